@@ -1,0 +1,68 @@
+//! Elementwise activations.
+//!
+//! - GELU, tanh form (the Foundry ViT): `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`.
+//! - GELU, exact form (VAT): `0.5·x·(1 + erf(x/√2))`.
+//! - SiLU: `x·σ(x)`; SwiGLU combines it as `silu(gate) ⊙ value`, where the gate is the **first**
+//!   half of the fused `w12` output (vla_foundry's chunk order).
+
+/// GELU with the tanh approximation, in place.
+pub fn gelu_tanh(x: &mut [f32]) {
+    const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+    for v in x {
+        let u = *v;
+        *v = 0.5 * u * (1.0 + (SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)).tanh());
+    }
+}
+
+/// GELU with the exact error function, in place.
+pub fn gelu_erf(x: &mut [f32]) {
+    for v in x {
+        let u = *v;
+        *v = 0.5 * u * (1.0 + libm::erff(u * std::f32::consts::FRAC_1_SQRT_2));
+    }
+}
+
+/// `x · sigmoid(x)`.
+pub fn silu(x: f32) -> f32 {
+    x / (1.0 + (-x).exp())
+}
+
+/// SwiGLU on a fused `[rows, 2·hidden]` matrix: returns `[rows, hidden]` with
+/// `silu(gate) ⊙ value`, gate = first half of each row.
+pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(fused.len() / 2);
+    for row in fused.chunks_exact(2 * hidden) {
+        let (gate, value) = row.split_at(hidden);
+        out.extend(gate.iter().zip(value).map(|(&g, &v)| silu(g) * v));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gelu_forms_agree_at_known_points_and_differ_slightly_elsewhere() {
+        let mut t = [0.0f32, 1.0, -1.0, 3.0];
+        let mut e = t;
+        gelu_tanh(&mut t);
+        gelu_erf(&mut e);
+        assert_eq!(t[0], 0.0);
+        assert!((e[1] - 0.841_344_7).abs() < 1e-6, "erf GELU(1) = {}", e[1]);
+        assert!((t[1] - 0.841_192).abs() < 1e-5, "tanh GELU(1) = {}", t[1]);
+        assert!(
+            (t[1] - e[1]).abs() > 1e-5,
+            "the two forms must be distinguishable"
+        );
+        assert!((e[2] + 0.158_655_3).abs() < 1e-6);
+    }
+
+    #[test]
+    fn swiglu_gates_with_the_first_half() {
+        let fused = [2.0, 0.0, 10.0, 20.0];
+        let y = swiglu(&fused, 2);
+        assert!((y[0] - silu(2.0) * 10.0).abs() < 1e-6);
+        assert_eq!(y[1], 0.0, "silu(0) gates the second value to zero");
+    }
+}

@@ -1,0 +1,298 @@
+//! Scaled dot-product attention over packed sequences.
+//!
+//! For each sequence and head: `softmax(q·kᵀ / √d + mask) · v`, with `q` `[lq, d]`, `k` and `v`
+//! `[lk, d]`. Several sequences are packed back to back without padding ([`Segment`] says where
+//! each one's queries and keys lie), and attention never crosses a segment, so a request batched
+//! with others sees exactly what it sees alone.
+//!
+//! Causal masking aligns queries to the **end** of the keys: query `i` of `lq` sits at position
+//! `lk − lq + i` and sees keys `0..=lk − lq + i`. With `lq == lk` that is the usual triangle;
+//! with `lq == 1` it is the last token attending to everything, which is what the LLM's last
+//! layer needs on the serving path.
+//!
+//! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
+//! projection output is read in place. Each (segment, head) pair runs as one rayon task; the
+//! score matrix of one pair is the only thing materialised.
+
+use rayon::prelude::*;
+
+use super::linear::matmul_transposed;
+
+/// Which keys a query may see.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionMask {
+    /// Every key (ViT, bidirectional action heads).
+    Bidirectional,
+    /// Keys up to the query's own position (the LLM, causal action heads).
+    Causal,
+}
+
+/// Rows of a row-major matrix with `stride` values per row, one tensor starting at `offset`.
+#[derive(Clone, Copy, Debug)]
+pub struct RowView<'a> {
+    /// The whole matrix.
+    pub data: &'a [f32],
+    /// Values per row.
+    pub stride: usize,
+    /// Column where this tensor (head 0) starts.
+    pub offset: usize,
+}
+
+/// Where one sequence's queries and keys sit in the packed rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Segment {
+    /// First query row.
+    pub q_start: usize,
+    /// Number of queries.
+    pub q_len: usize,
+    /// First key/value row.
+    pub k_start: usize,
+    /// Number of keys.
+    pub k_len: usize,
+}
+
+/// Attention for every segment and head; returns `[Σ q_len, heads·head_dim]` in segment order.
+pub fn attention(
+    q: RowView,
+    k: RowView,
+    v: RowView,
+    segments: &[Segment],
+    heads: usize,
+    head_dim: usize,
+    mask: AttentionMask,
+) -> Vec<f32> {
+    let width = heads * head_dim;
+    let total_q: usize = segments.iter().map(|s| s.q_len).sum();
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let tasks: Vec<(usize, usize)> = (0..segments.len())
+        .flat_map(|s| (0..heads).map(move |h| (s, h)))
+        .collect();
+    let results: Vec<Vec<f32>> = tasks
+        .par_iter()
+        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask))
+        .collect();
+    let mut out = vec![0.0; total_q * width];
+    let mut row_base = Vec::with_capacity(segments.len());
+    let mut acc = 0;
+    for seg in segments {
+        row_base.push(acc);
+        acc += seg.q_len;
+    }
+    for (&(s, h), result) in tasks.iter().zip(&results) {
+        for (i, row) in result.chunks_exact(head_dim).enumerate() {
+            let at = (row_base[s] + i) * width + h * head_dim;
+            out[at..at + head_dim].copy_from_slice(row);
+        }
+    }
+    out
+}
+
+fn gather(view: RowView, start: usize, len: usize, col: usize, head_dim: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len * head_dim);
+    for r in start..start + len {
+        let at = r * view.stride + view.offset + col;
+        out.extend_from_slice(&view.data[at..at + head_dim]);
+    }
+    out
+}
+
+#[allow(clippy::too_many_arguments)]
+fn head_attention(
+    q: RowView,
+    k: RowView,
+    v: RowView,
+    seg: Segment,
+    head: usize,
+    head_dim: usize,
+    scale: f32,
+    mask: AttentionMask,
+) -> Vec<f32> {
+    let (lq, lk) = (seg.q_len, seg.k_len);
+    let col = head * head_dim;
+    let qh = gather(q, seg.q_start, lq, col, head_dim);
+    let kh = gather(k, seg.k_start, lk, col, head_dim);
+    let vh = gather(v, seg.k_start, lk, col, head_dim);
+    let mut scores = vec![0.0; lq * lk];
+    matmul_transposed(&qh, lq, head_dim, &kh, lk, &mut scores, false);
+    for (i, row) in scores.chunks_exact_mut(lk).enumerate() {
+        let visible = match mask {
+            AttentionMask::Bidirectional => lk,
+            AttentionMask::Causal => (lk + i + 1).saturating_sub(lq).min(lk),
+        };
+        softmax_prefix(row, visible, scale);
+    }
+    // out = P · V, computed as P · (Vᵀ)ᵀ so the one product routine serves both.
+    let mut vt = vec![0.0; head_dim * lk];
+    for (j, row) in vh.chunks_exact(head_dim).enumerate() {
+        for (d, &x) in row.iter().enumerate() {
+            vt[d * lk + j] = x;
+        }
+    }
+    let mut out = vec![0.0; lq * head_dim];
+    matmul_transposed(&scores, lq, lk, &vt, head_dim, &mut out, false);
+    out
+}
+
+/// Softmax of `scale · row[..visible]`; the masked tail becomes exactly zero.
+fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
+    let (live, masked) = row.split_at_mut(visible);
+    masked.fill(0.0);
+    if live.is_empty() {
+        return;
+    }
+    for x in live.iter_mut() {
+        *x *= scale;
+    }
+    let max = live.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0f64;
+    for x in live.iter_mut() {
+        *x = (*x - max).exp();
+        sum += *x as f64;
+    }
+    let inv = (1.0 / sum) as f32;
+    for x in live.iter_mut() {
+        *x *= inv;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The definition, in f64, one query at a time.
+    fn slow(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        lq: usize,
+        lk: usize,
+        d: usize,
+        causal: bool,
+    ) -> Vec<f32> {
+        let mut out = vec![0.0; lq * d];
+        for i in 0..lq {
+            let visible = if causal { lk - lq + i + 1 } else { lk };
+            let scores: Vec<f64> = (0..visible)
+                .map(|j| {
+                    (0..d)
+                        .map(|c| q[i * d + c] as f64 * k[j * d + c] as f64)
+                        .sum::<f64>()
+                        / (d as f64).sqrt()
+                })
+                .collect();
+            let max = scores.iter().cloned().fold(f64::MIN, f64::max);
+            let exps: Vec<f64> = scores.iter().map(|s| (s - max).exp()).collect();
+            let sum: f64 = exps.iter().sum();
+            for c in 0..d {
+                out[i * d + c] = (0..visible)
+                    .map(|j| exps[j] / sum * v[j * d + c] as f64)
+                    .sum::<f64>() as f32;
+            }
+        }
+        out
+    }
+
+    fn plain(x: &[f32], d: usize) -> RowView<'_> {
+        RowView {
+            data: x,
+            stride: d,
+            offset: 0,
+        }
+    }
+
+    fn data(n: usize, seed: usize) -> Vec<f32> {
+        (0..n)
+            .map(|i| (((i * 31 + seed * 17) % 29) as f32 - 14.0) / 7.0)
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_definition_for_both_masks_and_query_subsets() {
+        let (lk, d) = (7, 4);
+        let k = data(lk * d, 1);
+        let v = data(lk * d, 2);
+        for &(lq, causal) in &[(7, true), (7, false), (1, true), (3, true)] {
+            let q = data(lq * d, 3);
+            let mask = if causal {
+                AttentionMask::Causal
+            } else {
+                AttentionMask::Bidirectional
+            };
+            let seg = Segment {
+                q_start: 0,
+                q_len: lq,
+                k_start: 0,
+                k_len: lk,
+            };
+            let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
+            let want = slow(&q, &k, &v, lq, lk, d, causal);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-5, "lq={lq} causal={causal}: {g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn packed_segments_do_not_see_each_other() {
+        // Two sequences of lengths 3 and 5, two heads, fused qkv rows of width 3·2·d.
+        let (d, heads) = (2, 2);
+        let width = heads * d;
+        let rows = 8;
+        let qkv = data(rows * 3 * width, 5);
+        let view = |offset| RowView {
+            data: &qkv,
+            stride: 3 * width,
+            offset,
+        };
+        let segs = [
+            Segment {
+                q_start: 0,
+                q_len: 3,
+                k_start: 0,
+                k_len: 3,
+            },
+            Segment {
+                q_start: 3,
+                q_len: 5,
+                k_start: 3,
+                k_len: 5,
+            },
+        ];
+        let packed = attention(
+            view(0),
+            view(width),
+            view(2 * width),
+            &segs,
+            heads,
+            d,
+            AttentionMask::Causal,
+        );
+        for seg in segs {
+            let alone_rows = &qkv[seg.q_start * 3 * width..(seg.q_start + seg.q_len) * 3 * width];
+            let v = |offset| RowView {
+                data: alone_rows,
+                stride: 3 * width,
+                offset,
+            };
+            let one = Segment {
+                q_start: 0,
+                q_len: seg.q_len,
+                k_start: 0,
+                k_len: seg.k_len,
+            };
+            let alone = attention(
+                v(0),
+                v(width),
+                v(2 * width),
+                &[one],
+                heads,
+                d,
+                AttentionMask::Causal,
+            );
+            assert_eq!(
+                &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],
+                &alone[..]
+            );
+        }
+    }
+}

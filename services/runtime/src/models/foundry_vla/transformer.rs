@@ -1,0 +1,247 @@
+//! vla_foundry's native transformer (`models/transformer.py`), shared by the LLM and the head.
+//!
+//! A block is pre-norm: `x = x + out_proj(attn(rope(in_proj(attention_norm(x)))))`, then
+//! `x = x + w3(silu(gate) ⊙ value)` with `gate, value = w12(ffn_norm(x))` (gate first). LayerNorms
+//! have weight and bias; projections have no bias; `in_proj` is chunked into q, k, v thirds.
+//! An optional `post_embed_norm` normalises the input embeddings. The block outputs are the
+//! **pre-final-norm** residual stream: the Foundry backbone conditions on them and the head reads
+//! its velocity from them, and `norm` is never applied on either path.
+//!
+//! Sequences are packed (`[Σ len, dim]`, no padding) and attention stays inside each sequence.
+//! When the caller only needs the last `n` positions of each sequence from the final layer
+//! ([`Taps::tail`]), that layer computes queries, the output projection and the MLP for those
+//! rows alone; keys and values still cover the whole sequence.
+
+use crate::layers::activation::swiglu;
+use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::{LayerNorm, Linear, Rope};
+use crate::weights::Weights;
+use crate::Result;
+
+use super::config::TransformerConfig;
+
+/// One pre-norm block.
+#[derive(Clone, Debug)]
+pub struct Block {
+    attention_norm: LayerNorm,
+    in_proj: Linear,
+    out_proj: Linear,
+    rope: Rope,
+    ffn_norm: LayerNorm,
+    w12: Linear,
+    w3: Linear,
+}
+
+impl Block {
+    /// Loads `layers.{i}` from `vb` (already prefixed).
+    pub fn load(vb: &Weights, cfg: &TransformerConfig) -> Result<Self> {
+        let (d, f) = (cfg.dim, cfg.ffn_dim);
+        let attn = vb.pp("attention");
+        Ok(Block {
+            attention_norm: LayerNorm::load(&vb.pp("attention_norm"), d, cfg.eps)?,
+            in_proj: Linear::load(&attn.pp("in_proj"), d, 3 * d, false)?,
+            out_proj: Linear::load(&attn.pp("out_proj"), d, d, false)?,
+            rope: Rope::load(&attn.pp("pos_embed"), cfg.head_dim())?,
+            ffn_norm: LayerNorm::load(&vb.pp("ffn_norm"), d, cfg.eps)?,
+            w12: Linear::load(&vb.pp("feed_forward").pp("w12"), d, 2 * f, false)?,
+            w3: Linear::load(&vb.pp("feed_forward").pp("w3"), f, d, false)?,
+        })
+    }
+}
+
+/// Which block outputs a forward pass returns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Taps {
+    /// Return outputs of layers `first_layer..n_layers`.
+    pub first_layer: usize,
+    /// `Some(n)`: only the last `n` rows of each sequence (and the final layer computes only
+    /// those); `None`: every row.
+    pub tail: Option<usize>,
+}
+
+/// What a forward pass produced.
+#[derive(Debug, Default)]
+pub struct TransformerOutput {
+    /// Tapped layer outputs, ascending layer order; each is `[Σ rows, dim]` in sequence order.
+    pub layers: Vec<Vec<f32>>,
+    /// The post-embedding norm's output, when the model has one and `keep_post_embed` was set.
+    pub post_embed: Option<Vec<f32>>,
+}
+
+/// The transformer stack.
+#[derive(Clone, Debug)]
+pub struct Transformer {
+    cfg: TransformerConfig,
+    post_embed_norm: Option<LayerNorm>,
+    layers: Vec<Block>,
+}
+
+impl Transformer {
+    /// Loads `layers.*` (and `post_embed_norm` when configured) from `vb`.
+    pub fn load(vb: &Weights, cfg: &TransformerConfig) -> Result<Self> {
+        let post_embed_norm = if cfg.post_embed_norm {
+            Some(LayerNorm::load(
+                &vb.pp("post_embed_norm"),
+                cfg.dim,
+                cfg.eps,
+            )?)
+        } else {
+            None
+        };
+        let layers = (0..cfg.layers)
+            .map(|i| Block::load(&vb.pp(format!("layers.{i}")), cfg))
+            .collect::<Result<_>>()?;
+        Ok(Transformer {
+            cfg: cfg.clone(),
+            post_embed_norm,
+            layers,
+        })
+    }
+
+    /// The geometry.
+    pub fn config(&self) -> &TransformerConfig {
+        &self.cfg
+    }
+
+    /// Runs packed sequences `x` (`[Σ seq_lens, dim]`) through every block.
+    pub fn forward(
+        &self,
+        mut x: Vec<f32>,
+        seq_lens: &[usize],
+        taps: Taps,
+        keep_post_embed: bool,
+    ) -> TransformerOutput {
+        let d = self.cfg.dim;
+        let mut out = TransformerOutput::default();
+        if let Some(norm) = &self.post_embed_norm {
+            x = norm.forward(&x);
+            if keep_post_embed {
+                out.post_embed = Some(x.clone());
+            }
+        }
+        let positions: Vec<usize> = seq_lens.iter().flat_map(|&len| 0..len).collect();
+        let full: Vec<Segment> = segments(seq_lens, None);
+        let n_layers = self.layers.len();
+        for (i, block) in self.layers.iter().enumerate() {
+            let last = i + 1 == n_layers;
+            match taps.tail {
+                Some(n) if last => {
+                    let tail_segments = segments(seq_lens, Some(n));
+                    let y = self.block_forward(block, &x, &positions, &full, &tail_segments);
+                    out.layers.push(y);
+                    return out;
+                }
+                _ => {
+                    x = self.block_forward(block, &x, &positions, &full, &full);
+                }
+            }
+            if i >= taps.first_layer {
+                out.layers.push(match taps.tail {
+                    Some(n) => tail_rows(&x, seq_lens, n, d),
+                    None => x.clone(),
+                });
+            }
+        }
+        out
+    }
+
+    /// One block; queries (and the rows returned) are those of `q_segments`.
+    fn block_forward(
+        &self,
+        block: &Block,
+        x: &[f32],
+        positions: &[usize],
+        full: &[Segment],
+        q_segments: &[Segment],
+    ) -> Vec<f32> {
+        let d = self.cfg.dim;
+        let rows = positions.len();
+        let h = block.attention_norm.forward(x);
+        let mut qkv = block.in_proj.forward(&h, rows);
+        block
+            .rope
+            .apply(&mut qkv, 3 * d, 0, self.cfg.heads, positions);
+        block
+            .rope
+            .apply(&mut qkv, 3 * d, d, self.cfg.heads, positions);
+        let view = |offset| RowView {
+            data: &qkv,
+            stride: 3 * d,
+            offset,
+        };
+        let segs: Vec<Segment> = q_segments
+            .iter()
+            .zip(full)
+            .map(|(q, kv)| Segment {
+                q_start: q.q_start,
+                q_len: q.q_len,
+                k_start: kv.k_start,
+                k_len: kv.k_len,
+            })
+            .collect();
+        let mask = if self.cfg.causal {
+            AttentionMask::Causal
+        } else {
+            AttentionMask::Bidirectional
+        };
+        let attn = attention(
+            view(0),
+            view(d),
+            view(2 * d),
+            &segs,
+            self.cfg.heads,
+            self.cfg.head_dim(),
+            mask,
+        );
+        let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
+        let mut y = block.out_proj.forward(&attn, q_rows);
+        // Residual: the query rows of x, in segment order.
+        let mut r = 0;
+        for s in &segs {
+            for row in s.q_start..s.q_start + s.q_len {
+                for c in 0..d {
+                    y[r * d + c] += x[row * d + c];
+                }
+                r += 1;
+            }
+        }
+        let h2 = block.ffn_norm.forward(&y);
+        let gated = swiglu(&block.w12.forward(&h2, q_rows), self.cfg.ffn_dim);
+        let mlp = block.w3.forward(&gated, q_rows);
+        for (a, b) in y.iter_mut().zip(&mlp) {
+            *a += b;
+        }
+        y
+    }
+}
+
+/// Full-sequence segments, or the last `tail` queries of each sequence over all its keys.
+fn segments(seq_lens: &[usize], tail: Option<usize>) -> Vec<Segment> {
+    let mut start = 0;
+    seq_lens
+        .iter()
+        .map(|&len| {
+            let q_len = tail.map_or(len, |n| n.min(len));
+            let seg = Segment {
+                q_start: start + len - q_len,
+                q_len,
+                k_start: start,
+                k_len: len,
+            };
+            start += len;
+            seg
+        })
+        .collect()
+}
+
+/// The last `n` rows of each packed sequence.
+pub(crate) fn tail_rows(x: &[f32], seq_lens: &[usize], n: usize, d: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(seq_lens.len() * n * d);
+    let mut start = 0;
+    for &len in seq_lens {
+        let from = start + len - n.min(len);
+        out.extend_from_slice(&x[from * d..(start + len) * d]);
+        start += len;
+    }
+    out
+}
