@@ -14,6 +14,11 @@ use crate::Result;
 const PARALLEL_MIN_FLOPS: usize = 1 << 20;
 
 /// `out[m×n] (+)= a[m×k] · b[n×k]ᵀ`, all row-major.
+///
+/// Each output row is bitwise independent of the other rows, which is what makes batching
+/// invisible in the results: faer's blocked kernel computes a row the same way whatever `m` is
+/// (checked for m ≥ 2), but it sends a single row down a matrix-vector path with another
+/// summation order. A lone row is therefore computed as the first of two.
 pub fn matmul_transposed(
     a: &[f32],
     m: usize,
@@ -32,6 +37,21 @@ pub fn matmul_transposed(
     if k == 0 {
         if !accumulate {
             out.fill(0.0);
+        }
+        return;
+    }
+    if m == 1 {
+        let mut a2 = Vec::with_capacity(2 * k);
+        a2.extend_from_slice(a);
+        a2.extend_from_slice(a);
+        let mut out2 = vec![0.0; 2 * n];
+        matmul_transposed(&a2, 2, k, b, n, &mut out2, false);
+        if accumulate {
+            for (o, v) in out.iter_mut().zip(&out2[..n]) {
+                *o += v;
+            }
+        } else {
+            out.copy_from_slice(&out2[..n]);
         }
         return;
     }
@@ -176,6 +196,20 @@ mod tests {
                     "{f} vs {s} at {rows}x{inp}x{out}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn each_row_is_bitwise_independent_of_the_rows_around_it() {
+        let (k, n) = (96, 40);
+        let a: Vec<f32> = (0..50 * k).map(|i| ((i * 104729 % 997) as f32 - 498.0) / 600.0).collect();
+        let b: Vec<f32> = (0..n * k).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 700.0).collect();
+        let mut all = vec![0.0; 50 * n];
+        matmul_transposed(&a, 50, k, &b, n, &mut all, false);
+        for m in [1, 2, 3, 17] {
+            let mut part = vec![0.0; m * n];
+            matmul_transposed(&a[..m * k], m, k, &b, n, &mut part, false);
+            assert_eq!(part, all[..m * n], "m = {m}");
         }
     }
 
