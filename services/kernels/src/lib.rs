@@ -1,1 +1,232 @@
-//! placeholder
+//! bf16 matrix-multiply kernels for vla-mesh's `--precision bf16` path.
+//!
+//! This crate owns one operation, the Linear-layer product under torch's CPU bf16 autocast
+//! (spec foundry-vla.md §"Precision": "amp_bf16" = autocast bf16 over fp32 weights):
+//!
+//! ```text
+//! out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ   (+ out when accumulating), f32 accumulation
+//! ```
+//!
+//! where `a` is an f32 activation (row-major) and `W` a PyTorch `nn.Linear.weight` `[n×k]`. It does not
+//! own bias, activation functions or any model logic; the runtime adds those.
+//!
+//! # Use
+//!
+//! ```
+//! use vla_kernels::{best_kernel, matmul_bf16, PackedWeight};
+//! let (m, n, k) = (2, 3, 4);
+//! let w: Vec<f32> = (0..n * k).map(|i| i as f32 * 0.25).collect(); // [n×k], as nn.Linear stores it
+//! let packed = PackedWeight::from_f32(&w, n, k, best_kernel())?;   // once, at load
+//! let a = vec![1.0f32; m * k];
+//! let mut out = vec![0.0f32; m * n];
+//! matmul_bf16(&a, m, &packed, &mut out, false)?;
+//! assert_eq!(out, [1.5, 5.5, 9.5, 1.5, 5.5, 9.5]);
+//! # Ok::<(), vla_kernels::KernelError>(())
+//! ```
+//!
+//! # Kernels
+//!
+//! Chosen at run time, best first: [`KernelKind::Amx`] (AMX tiles, `TDPBF16PS`),
+//! [`KernelKind::Avx512Bf16`] (`VDPBF16PS`) and [`KernelKind::Portable`] (plain Rust). All three read
+//! the same packed weights and multiply the same bf16 operands, so they agree to f32
+//! accumulation-order noise: a machine without AMX gets the next-best kernel with the same results.
+//! [`detection_report`] says which kernels can run and why the others cannot.
+//!
+//! # Numerics
+//!
+//! - Weights are rounded to bf16 once, at packing (round-to-nearest-even, bit-identical to
+//!   `half::bf16::from_f32`); memory is 2 bytes per weight plus padding to 16 columns × 32 `k`.
+//! - Activations are rounded the same way inside the kernel, one row block at a time.
+//! - Products are accumulated in f32. Subnormal bf16 operands count as zero in every kernel (the AMX
+//!   and AVX-512 instructions flush them; the portable kernel mimics that), a difference from exact
+//!   bf16 arithmetic below 1.2e-38 per term.
+//! - NaN and infinity propagate as in IEEE arithmetic.
+//!
+//! # Threads
+//!
+//! Products use rayon's current pool, split over rows when there are many and over output columns
+//! otherwise; kernels never nest parallel regions. Call from inside a rayon pool of the size you want.
+
+#![deny(missing_docs)]
+
+#[cfg(target_arch = "x86_64")]
+mod amx;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+mod buffer;
+mod detect;
+mod driver;
+mod error;
+mod pack;
+mod portable;
+
+pub use error::KernelError;
+pub use pack::PackedWeight;
+
+/// A bf16 GEMM implementation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum KernelKind {
+    /// Intel AMX tiles (`TDPBF16PS`): Sapphire Rapids and later, Linux only.
+    Amx,
+    /// AVX-512 BF16 (`VDPBF16PS`): Cooper Lake, Sapphire Rapids, Zen 4 and later.
+    Avx512Bf16,
+    /// Plain Rust on widened bf16 values; runs everywhere.
+    Portable,
+}
+
+impl KernelKind {
+    /// Every kernel, best first.
+    pub const ALL: [KernelKind; 3] = [
+        KernelKind::Amx,
+        KernelKind::Avx512Bf16,
+        KernelKind::Portable,
+    ];
+
+    /// The stable name: `"amx"`, `"avx512_bf16"` or `"portable"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            KernelKind::Amx => "amx",
+            KernelKind::Avx512Bf16 => "avx512_bf16",
+            KernelKind::Portable => "portable",
+        }
+    }
+}
+
+impl std::fmt::Display for KernelKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The fastest kernel that can run on this machine. The first call detects the CPU and, for AMX, asks
+/// Linux for tile permission; later calls return the cached answer.
+pub fn best_kernel() -> KernelKind {
+    KernelKind::ALL
+        .into_iter()
+        .find(|k| kernel_available(*k).is_ok())
+        .unwrap_or(KernelKind::Portable)
+}
+
+/// Every kernel that can run on this machine, best first; always ends with [`KernelKind::Portable`].
+pub fn available_kernels() -> Vec<KernelKind> {
+    KernelKind::ALL
+        .into_iter()
+        .filter(|k| kernel_available(*k).is_ok())
+        .collect()
+}
+
+/// One line per kernel saying whether it can run here and, if not, why (missing CPU flag, XCR0 state,
+/// refused AMX permission, architecture), then the kernel [`best_kernel`] picks.
+pub fn detection_report() -> String {
+    let mut report = String::new();
+    for kind in KernelKind::ALL {
+        let line = match kernel_available(kind) {
+            Ok(()) => format!("{kind}: available"),
+            Err(KernelError::Unavailable { reason, .. }) => {
+                format!("{kind}: unavailable ({reason})")
+            }
+            Err(other) => format!("{kind}: unavailable ({other})"),
+        };
+        report.push_str(&line);
+        if kind == KernelKind::Portable {
+            report.push_str(portable_note());
+        }
+        report.push('\n');
+    }
+    report.push_str(&format!("best: {}", best_kernel()));
+    report
+}
+
+#[cfg(target_arch = "x86_64")]
+fn portable_note() -> &'static str {
+    if detect::portable_has_avx2() {
+        " (AVX2 build)"
+    } else {
+        " (baseline build)"
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn portable_note() -> &'static str {
+    ""
+}
+
+/// `Ok(())` when `kind` can run here, else [`KernelError::Unavailable`] with the detection reason.
+pub(crate) fn kernel_available(kind: KernelKind) -> Result<(), KernelError> {
+    let found = match kind {
+        KernelKind::Portable => return Ok(()),
+        KernelKind::Amx => &detect::detection().amx,
+        KernelKind::Avx512Bf16 => &detect::detection().avx512_bf16,
+    };
+    found
+        .clone()
+        .map_err(|reason| KernelError::Unavailable { kind, reason })
+}
+
+/// `out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ` (row-major, f32), added to `out` instead when `accumulate`,
+/// with f32 accumulation, on the kernel `w.kind()`.
+///
+/// `a` is row-major `[m × k]` f32 and is rounded to bf16 (round-to-nearest-even, as torch autocast
+/// casts) block by block inside the kernel; it is never copied whole. `m = 0` is a no-op.
+///
+/// Errors: [`KernelError::ActivationLength`] when `a.len() != m × k`, [`KernelError::OutputLength`]
+/// when `out.len() != m × n`, [`KernelError::Dimension`] when `m × k` or `m × n` overflows,
+/// [`KernelError::Unavailable`] when `w.kind()` cannot run on this machine. `out` is untouched on error.
+pub fn matmul_bf16(
+    a: &[f32],
+    m: usize,
+    w: &PackedWeight,
+    out: &mut [f32],
+    accumulate: bool,
+) -> Result<(), KernelError> {
+    let (n, k) = (w.n(), w.k());
+    let overflow = |d: usize| KernelError::Dimension {
+        name: "m",
+        value: m,
+        min: 0,
+        max: usize::MAX / d,
+    };
+    let a_len = m.checked_mul(k).ok_or_else(|| overflow(k))?;
+    let out_len = m.checked_mul(n).ok_or_else(|| overflow(n))?;
+    if a.len() != a_len {
+        return Err(KernelError::ActivationLength {
+            m,
+            k,
+            expected: a_len,
+            actual: a.len(),
+        });
+    }
+    if out.len() != out_len {
+        return Err(KernelError::OutputLength {
+            m,
+            n,
+            expected: out_len,
+            actual: out.len(),
+        });
+    }
+    kernel_available(w.kind())?;
+    if m == 0 {
+        return Ok(());
+    }
+    // SAFETY (all arms): the kind's detection passed just above, which is the drivers' only extra
+    // requirement; lengths were checked against m, n, k.
+    match w.kind() {
+        KernelKind::Portable => unsafe {
+            driver::run::<portable::Portable>(a, m, w, out, accumulate)
+        },
+        #[cfg(target_arch = "x86_64")]
+        KernelKind::Avx512Bf16 => unsafe {
+            driver::run::<avx512::Avx512Bf16>(a, m, w, out, accumulate)
+        },
+        #[cfg(target_arch = "x86_64")]
+        KernelKind::Amx => unsafe { driver::run::<amx::Amx>(a, m, w, out, accumulate) },
+        #[cfg(not(target_arch = "x86_64"))]
+        other => {
+            return Err(KernelError::Unavailable {
+                kind: other,
+                reason: "not built for this architecture".into(),
+            })
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,91 @@
+//! Cache-line-aligned storage for packed weights and activation panels.
+//!
+//! Owns [`AlignedBuf`], a heap buffer whose start is 64-byte aligned so that every AMX tile row and every
+//! ZMM load of packed data stays inside one cache line, and the per-thread panel cache that lets repeated
+//! products reuse one activation panel instead of faulting in fresh pages on each call. Nothing here knows
+//! about layouts; the kernels decide what the bytes mean.
+
+use std::cell::Cell;
+
+/// One cache line; the unit the buffers are allocated in.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+struct Line([u8; 64]);
+
+/// A zero-initialised, 64-byte aligned byte buffer.
+#[derive(Default)]
+pub(crate) struct AlignedBuf {
+    lines: Vec<Line>,
+}
+
+impl AlignedBuf {
+    /// A buffer of at least `bytes` bytes (rounded up to whole cache lines), all zero.
+    pub(crate) fn zeroed(bytes: usize) -> Self {
+        AlignedBuf {
+            lines: vec![Line([0; 64]); bytes.div_ceil(64)],
+        }
+    }
+
+    /// Capacity in bytes (a multiple of 64).
+    pub(crate) fn bytes(&self) -> usize {
+        self.lines.len() * 64
+    }
+
+    /// Makes the buffer hold at least `bytes` bytes, keeping its allocation when it is large enough.
+    /// Contents are unspecified afterwards: callers overwrite what they read.
+    pub(crate) fn reserve_bytes(&mut self, bytes: usize) {
+        let lines = bytes.div_ceil(64);
+        if self.lines.len() < lines {
+            self.lines = vec![Line([0; 64]); lines];
+        }
+    }
+
+    /// Start of the buffer.
+    pub(crate) fn as_ptr(&self) -> *const u8 {
+        self.lines.as_ptr().cast()
+    }
+
+    /// Start of the buffer, writable.
+    pub(crate) fn as_mut_ptr(&mut self) -> *mut u8 {
+        self.lines.as_mut_ptr().cast()
+    }
+
+    /// The buffer as bf16 bit patterns.
+    pub(crate) fn as_u16(&self) -> &[u16] {
+        // SAFETY: the Vec owns `bytes()` initialised bytes at 64-byte alignment, which satisfies u16's
+        // alignment; every bit pattern is a valid u16; the borrow of `self` keeps the memory alive.
+        unsafe { std::slice::from_raw_parts(self.as_ptr().cast(), self.bytes() / 2) }
+    }
+
+    /// The buffer as writable bf16 bit patterns.
+    pub(crate) fn as_u16_mut(&mut self) -> &mut [u16] {
+        let len = self.bytes() / 2;
+        // SAFETY: as in `as_u16`, and the exclusive borrow of `self` rules out aliasing.
+        unsafe { std::slice::from_raw_parts_mut(self.as_mut_ptr().cast(), len) }
+    }
+}
+
+thread_local! {
+    /// One panel per thread, reused across calls. Taken out while in use, so a product that re-enters
+    /// the kernels on the same thread (rayon work stealing) simply allocates its own.
+    static PANEL: Cell<AlignedBuf> = Cell::new(AlignedBuf::default());
+}
+
+/// Borrows this thread's cached panel buffer with room for `bytes` bytes.
+pub(crate) fn take_panel(bytes: usize) -> AlignedBuf {
+    let mut buf = PANEL.with(|p| p.take());
+    buf.reserve_bytes(bytes);
+    buf
+}
+
+/// Returns a panel buffer to this thread's cache, keeping the larger of it and whatever is cached.
+pub(crate) fn put_panel(buf: AlignedBuf) {
+    PANEL.with(|p| {
+        let cached = p.take();
+        p.set(if cached.bytes() > buf.bytes() {
+            cached
+        } else {
+            buf
+        });
+    });
+}
