@@ -132,14 +132,22 @@ struct TensorDesc {
     stride: Vec<u64>,
 }
 
+/// The top-level keys for error messages; a bare state dict can have thousands, so only the
+/// first few are listed.
 fn dict_keys(v: &Value) -> Vec<String> {
-    v.as_dict()
-        .map(|d| {
-            d.iter()
-                .map(|(k, _)| k.as_str().map_or_else(|| k.describe(), str::to_string))
-                .collect()
-        })
-        .unwrap_or_default()
+    const SHOWN: usize = 16;
+    let Some(d) = v.as_dict() else {
+        return Vec::new();
+    };
+    let mut keys: Vec<String> = d
+        .iter()
+        .take(SHOWN)
+        .map(|(k, _)| k.as_str().map_or_else(|| k.describe(), str::to_string))
+        .collect();
+    if d.len() > SHOWN {
+        keys.push(format!("... and {} more", d.len() - SHOWN));
+    }
+    keys
 }
 
 fn select_state_dict<'a>(

@@ -375,3 +375,42 @@ fn wrong_containers_get_their_own_errors() {
     assert_eq!(read(&minimal).unwrap().len(), 16);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn random_byte_changes_in_the_pickle_never_panic() {
+    let Some(golden) = golden_dir() else { return };
+    let dir = scratch("mutate");
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        // xorshift64: deterministic, so a failure reproduces.
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    let (mut errors, mut ok) = (0, 0);
+    for round in 0..300 {
+        let (pos, byte) = (next(), next() as u8);
+        let path = head_variant(&golden, &dir, "mutated.pt", |e, b| {
+            if e != "data.pkl" {
+                return Edit::Keep;
+            }
+            let mut pkl = b.to_vec();
+            let at = (pos % pkl.len() as u64) as usize;
+            pkl[at] = byte;
+            Edit::Replace(pkl)
+        });
+        match read(&path) {
+            Ok(dict) => {
+                ok += 1;
+                assert!(dict.len() <= 16, "round {round}: {} tensors", dict.len());
+            }
+            Err(_) => errors += 1,
+        }
+    }
+    assert!(
+        errors > 100,
+        "only {errors} of 300 mutations were rejected ({ok} accepted)"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

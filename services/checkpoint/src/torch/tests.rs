@@ -194,3 +194,19 @@ fn non_tensor_values_are_an_error_only_when_used_as_tensors() {
         Err(CheckpointError::DuplicateTensor { name }) if name == "w"
     ));
 }
+
+#[test]
+fn missing_key_errors_list_only_the_first_keys_of_a_large_dict() {
+    let big = Value::Dict(
+        (0..100)
+            .map(|i| (s(&format!("w{i}")), fake_tensor("0")))
+            .collect(),
+    );
+    let err = select_state_dict(&big, &TopLevelKey::Named("state_dict".into())).unwrap_err();
+    let CheckpointError::TopLevelKeyMissing { available, .. } = err else {
+        panic!("unexpected error {err}");
+    };
+    assert_eq!(available.len(), 17);
+    assert_eq!(available[0], "w0");
+    assert_eq!(available[16], "... and 84 more");
+}
