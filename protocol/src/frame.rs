@@ -163,12 +163,12 @@ pub fn decode<M: Message>(
     let parsed: HeaderIn<M> = parse_header(header, limits)?;
     let layout = check_tensors(&parsed.tensors, payload.len() as u64, limits)?;
     let mut tensors = Vec::with_capacity(layout.len());
-    for (entry, (dtype, shape, start, end)) in parsed.tensors.into_iter().zip(layout) {
+    for (entry, placed) in parsed.tensors.into_iter().zip(layout) {
         tensors.push(WireTensor {
             name: entry.name,
-            dtype,
-            shape,
-            data: payload[start..end].to_vec(),
+            dtype: placed.dtype,
+            shape: placed.shape,
+            data: payload[placed.start..placed.end].to_vec(),
         });
     }
     Ok((parsed.body, tensors))
@@ -520,14 +520,20 @@ impl<'de> Visitor<'de> for ShapeSeed<'_> {
     }
 }
 
-/// Checks every tensor entry against the limits and the payload; returns, per entry, its dtype,
-/// shape and byte range in the payload.
-#[allow(clippy::type_complexity)]
+/// A tensor entry that passed every check: where its bytes are in the payload.
+struct Placed {
+    dtype: DType,
+    shape: Vec<usize>,
+    start: usize,
+    end: usize,
+}
+
+/// Checks every tensor entry against the limits and the payload.
 fn check_tensors(
     entries: &[EntryIn],
     payload_len: u64,
     limits: &Limits,
-) -> Result<Vec<(DType, Vec<usize>, usize, usize)>, ProtocolError> {
+) -> Result<Vec<Placed>, ProtocolError> {
     let mut names = HashSet::with_capacity(entries.len());
     let mut layout = Vec::with_capacity(entries.len());
     let mut previous_end = 0u64;
@@ -587,7 +593,12 @@ fn check_tensors(
             .iter()
             .map(|&d| to_usize(d))
             .collect::<Result<Vec<usize>, _>>()?;
-        layout.push((dtype, shape, to_usize(entry.offset)?, to_usize(end)?));
+        layout.push(Placed {
+            dtype,
+            shape,
+            start: to_usize(entry.offset)?,
+            end: to_usize(end)?,
+        });
         previous_end = end;
     }
     if previous_end < payload_len {

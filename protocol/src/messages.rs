@@ -137,8 +137,8 @@ impl Message for InferRequest {
 
 /// The router's answer to one [`InferRequest`]; every request gets exactly one.
 ///
-/// On success the frame carries the tensor `actions` `[T, A]` f32 (denormalization is the robot
-/// client's job, as in the reference policy server); on error it carries no tensors.
+/// On success the frame carries the tensor `actions` `[T, A]` f32, in the model's normalized
+/// action space (the space of the request's `past_actions`); on error it carries no tensors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InferReply {
     /// The request's `request_id`.
