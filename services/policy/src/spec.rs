@@ -1,0 +1,356 @@
+//! Everything one checkpoint fixes about the policy I/O path, validated once and shared by all
+//! client sessions.
+//!
+//! What it owns: [`PolicySpec`], built from the checkpoint files ([`CheckpointConfigs`]), the
+//! processor folder and [`PolicyOptions`]. It resolves field names and pose groups, the layout
+//! of the model's action and proprio vectors, the absolute action buffer layout, the image
+//! slots, the image chain settings and the gripper snap values, and refuses configurations the
+//! reference code would crash on or mishandle. The per-client state lives in `adapter`.
+//!
+//! Spec: foundry-vla.md §1.8 (I/O sizes), §3, §5.2–5.4; golden README `policy_io` → adapter
+//! trace config.
+
+use std::path::Path;
+
+use crate::config::{parse_image_name, CheckpointConfigs, RoboticsDataParams};
+use crate::error::{PolicyError, Result};
+use crate::gripper::{GripperField, DEFAULT_CLOSE_THRESHOLD, DEFAULT_OPEN_THRESHOLD};
+use crate::images::ResizeMethod;
+use crate::normalizer::RoboticsNormalizer;
+use crate::observation::{FieldComponent, FieldMapping};
+use crate::processor::{ProcessorVariant, SmolVlmImageConfig, SmolVlmImageProcessor};
+use crate::prompt::{ChatTemplate, PromptProcessor};
+
+/// Serving options that are not in the checkpoint.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PolicyOptions {
+    /// Replan when the per-client counter modulo this equals this − 1.
+    pub open_loop_steps: usize,
+    /// Closed → open when the [0, 1] gripper value rises above this.
+    pub gripper_open_threshold: f64,
+    /// Open → closed when it falls below this.
+    pub gripper_close_threshold: f64,
+}
+
+impl PolicyOptions {
+    /// The settings of the reference `launch_inference_policy.sh`: 8 open-loop steps, 0.6 / 0.4.
+    pub fn lbm_launch_defaults() -> Self {
+        Self {
+            open_loop_steps: 8,
+            gripper_open_threshold: DEFAULT_OPEN_THRESHOLD,
+            gripper_close_threshold: DEFAULT_CLOSE_THRESHOLD,
+        }
+    }
+}
+
+/// How the prompt is produced.
+#[derive(Debug)]
+pub enum TextPipeline {
+    /// Render, expand and tokenize: model inputs carry `input_ids`.
+    Tokenize(PromptProcessor),
+    /// Render only (the optional template, else the reference fallback); `input_ids` stay empty
+    /// for a downstream tokenizer.
+    RenderOnly(Option<ChatTemplate>),
+}
+
+/// One lowdim field and where it sits.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LowdimField {
+    /// Resolved name.
+    pub mapping: FieldMapping,
+    /// Width.
+    pub dim: usize,
+    /// Offset in the model vector (and in the absolute buffer entry, which has the same layout
+    /// with `_relative` stripped).
+    pub offset: usize,
+}
+
+/// One image slot of the model input.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ImageSlotSpec {
+    /// `<camera>_t<index>`.
+    pub name: String,
+    /// Camera key in the observation.
+    pub camera: String,
+    /// Index into the image buffer.
+    pub buffer_index: usize,
+}
+
+/// A pose group whose fields are relative: converted as one SE(3) pose.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RelativePoseGroup {
+    /// Index of the xyz field in its field list.
+    pub xyz: usize,
+    /// Index of the rot_6d field in its field list.
+    pub rot: usize,
+}
+
+/// The validated, shared description of one checkpoint's policy I/O.
+#[derive(Debug)]
+pub struct PolicySpec {
+    pub(crate) data: RoboticsDataParams,
+    pub(crate) normalizer: RoboticsNormalizer,
+    pub(crate) action_fields: Vec<LowdimField>,
+    pub(crate) action_groups: Vec<RelativePoseGroup>,
+    pub(crate) proprio_fields: Vec<LowdimField>,
+    pub(crate) proprio_groups: Vec<RelativePoseGroup>,
+    pub(crate) action_dim: usize,
+    pub(crate) proprio_dim: usize,
+    pub(crate) past: usize,
+    pub(crate) future: usize,
+    pub(crate) cameras: Vec<String>,
+    pub(crate) image_slots: Vec<ImageSlotSpec>,
+    pub(crate) image_buffer_len: usize,
+    pub(crate) resize_size: (u32, u32),
+    pub(crate) resize_method: ResizeMethod,
+    pub(crate) crop_hw: (u32, u32),
+    pub(crate) image_processor: SmolVlmImageProcessor,
+    pub(crate) text: TextPipeline,
+    pub(crate) options: PolicyOptions,
+    pub(crate) gripper_fields: Vec<GripperField>,
+}
+
+fn invalid(field: &str, value: String, reason: &str) -> PolicyError {
+    PolicyError::InvalidConfigValue { file: "config_processor.yaml".into(), field: field.into(), value, reason: reason.into() }
+}
+
+impl PolicySpec {
+    /// Loads a checkpoint folder (config files + stats) and a processor folder (tokenizer.json,
+    /// chat template, preprocessor_config.json, processor_config.json).
+    pub fn from_dirs(checkpoint_dir: &Path, processor_dir: &Path, options: PolicyOptions) -> Result<Self> {
+        let configs = CheckpointConfigs::load(checkpoint_dir)?;
+        let image_config = SmolVlmImageConfig::from_dir(processor_dir)?;
+        let prompt = PromptProcessor::from_dir(processor_dir, configs.data.img_num_tokens, None)?;
+        Self::new(configs, image_config, TextPipeline::Tokenize(prompt), options)
+    }
+
+    /// Assembles and validates a spec. `image_config` is the processor folder's
+    /// preprocessor_config.json; the checkpoint's `processor_kwargs` are applied here.
+    pub fn new(
+        configs: CheckpointConfigs,
+        image_config: SmolVlmImageConfig,
+        text: TextPipeline,
+        options: PolicyOptions,
+    ) -> Result<Self> {
+        let CheckpointConfigs { data, normalization, stats, preprocessing } = configs;
+        if options.open_loop_steps == 0 {
+            return Err(PolicyError::InvalidConfigValue {
+                file: "policy options".into(),
+                field: "open_loop_steps".into(),
+                value: "0".into(),
+                reason: "must be at least 1".into(),
+            });
+        }
+        let normalizer = RoboticsNormalizer::new(normalization, stats)?;
+        let layout = |fields: &[String]| -> Result<(Vec<LowdimField>, usize)> {
+            let mut out = Vec::with_capacity(fields.len());
+            let mut offset = 0;
+            for f in fields {
+                let mapping = FieldMapping::parse(f)?;
+                let dim = normalizer.field_dimension(f)?;
+                if dim != mapping.component.dim() {
+                    return Err(PolicyError::BadStatsShape {
+                        field: f.clone(),
+                        key: "mean".into(),
+                        reason: format!("width {dim}, but the field is a {:?} of width {}", mapping.component, mapping.component.dim()),
+                    });
+                }
+                out.push(LowdimField { mapping, dim, offset });
+                offset += dim;
+            }
+            Ok((out, offset))
+        };
+        let (action_fields, action_dim) = layout(&data.action_fields)?;
+        let (proprio_fields, proprio_dim) = layout(&data.proprioception_fields)?;
+        for (declared, actual, name) in [
+            (data.action_dim, action_dim, "action_dim"),
+            (data.proprioception_dim, proprio_dim, "proprioception_dim"),
+        ] {
+            if let Some(d) = declared.filter(|&d| d != actual) {
+                return Err(invalid(name, d.to_string(), &format!("the fields' stats add up to {actual}")));
+            }
+        }
+        if let Some(dup) = data.action_fields.iter().find(|f| data.proprioception_fields.contains(f)) {
+            return Err(invalid("proprioception_fields", dup.clone(), "also an action field; the reference's lowdim dict would mix them"));
+        }
+        let action_groups = relative_groups(&data, &action_fields, "action_fields")?;
+        let proprio_groups = relative_groups(&data, &proprio_fields, "proprioception_fields")?;
+        check_output_poses(&action_fields)?;
+
+        let mut cameras: Vec<String> = Vec::new();
+        let mut indices = Vec::new();
+        for name in &data.image_names {
+            let (cam, t) = parse_image_name(name)
+                .ok_or_else(|| invalid("image_names", name.clone(), "expected `<camera>_t<integer>`"))?;
+            if !cameras.iter().any(|c| c == cam) {
+                cameras.push(cam.to_string());
+            }
+            indices.push((name.clone(), cam.to_string(), t));
+        }
+        let (min_t, max_t) = indices.iter().fold((i64::MAX, i64::MIN), |(lo, hi), (_, _, t)| (lo.min(*t), hi.max(*t)));
+        let image_buffer_len = if indices.is_empty() { 0 } else { (max_t - min_t + 1) as usize };
+        let mut image_slots = Vec::with_capacity(indices.len());
+        for (name, camera, t) in indices {
+            let idx = image_buffer_len as i64 - 1 + t;
+            if idx < 0 {
+                return Err(invalid("image_names", name, "timestep index falls before the image buffer"));
+            }
+            image_slots.push(ImageSlotSpec { name, camera, buffer_index: idx as usize });
+        }
+
+        let variant = if data.use_hf_fast_tokenizer { ProcessorVariant::Fast } else { ProcessorVariant::Slow };
+        let image_processor = SmolVlmImageProcessor::new(image_config.with_kwargs(&data.processor_kwargs)?, variant)?;
+
+        let mut gripper_fields = Vec::new();
+        for f in &action_fields {
+            if f.mapping.field.contains("gripper") {
+                if let Some((closed, open)) = normalizer.global_min_max(&f.mapping.absolute) {
+                    gripper_fields.push(GripperField { field: f.mapping.absolute.clone(), snap_closed: closed, snap_open: open });
+                }
+            }
+        }
+        let [crop_h, crop_w] = data.augmentation.image.crop.shape;
+        Ok(Self {
+            past: data.lowdim_past_timesteps,
+            future: data.lowdim_future_timesteps,
+            normalizer,
+            action_fields,
+            action_groups,
+            proprio_fields,
+            proprio_groups,
+            action_dim,
+            proprio_dim,
+            cameras,
+            image_slots,
+            image_buffer_len,
+            resize_size: preprocessing.resize_images_size,
+            resize_method: preprocessing.image_resizing_method,
+            crop_hw: (crop_h, crop_w),
+            image_processor,
+            text,
+            options,
+            gripper_fields,
+            data,
+        })
+    }
+
+    /// Width of the model's action vector.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Width of the model's proprio vector.
+    pub fn proprio_dim(&self) -> usize {
+        self.proprio_dim
+    }
+
+    /// Timesteps of the action chunk: past + 1 + future.
+    pub fn action_timesteps(&self) -> usize {
+        self.past + 1 + self.future
+    }
+
+    /// Past steps (the tensor anchor).
+    pub fn past_timesteps(&self) -> usize {
+        self.past
+    }
+
+    /// The action fields in model order.
+    pub fn action_fields(&self) -> &[LowdimField] {
+        &self.action_fields
+    }
+
+    /// The proprio fields in model order.
+    pub fn proprio_fields(&self) -> &[LowdimField] {
+        &self.proprio_fields
+    }
+
+    /// The image slots in model order.
+    pub fn image_slots(&self) -> &[ImageSlotSpec] {
+        &self.image_slots
+    }
+
+    /// The normalizer.
+    pub fn normalizer(&self) -> &RoboticsNormalizer {
+        &self.normalizer
+    }
+
+    /// The image processor.
+    pub fn image_processor(&self) -> &SmolVlmImageProcessor {
+        &self.image_processor
+    }
+
+    /// The serving options.
+    pub fn options(&self) -> &PolicyOptions {
+        &self.options
+    }
+
+    /// The data params.
+    pub fn data(&self) -> &RoboticsDataParams {
+        &self.data
+    }
+
+    /// Gripper fields under hysteresis with their snap values.
+    pub fn gripper_fields(&self) -> &[GripperField] {
+        &self.gripper_fields
+    }
+}
+
+/// Pairs the relative pose fields of `fields` into groups; refuses layouts the reference cannot
+/// convert (a relative pose field outside any pose group, a group with only one relative part,
+/// relative grippers).
+fn relative_groups(data: &RoboticsDataParams, fields: &[LowdimField], list: &str) -> Result<Vec<RelativePoseGroup>> {
+    let mut groups = Vec::new();
+    for f in fields {
+        if !f.mapping.relative {
+            continue;
+        }
+        if matches!(f.mapping.component, FieldComponent::Gripper { .. }) {
+            return Err(invalid(list, f.mapping.field.clone(), "relative non-pose fields are not supported by the reference"));
+        }
+        let group = data
+            .pose_groups
+            .iter()
+            .find(|g| g.position_key == f.mapping.absolute || g.rotation_key == f.mapping.absolute)
+            .ok_or_else(|| invalid(list, f.mapping.field.clone(), "relative pose field without a pose group"))?;
+        let find = |key: &str| fields.iter().position(|g| g.mapping.relative && g.mapping.absolute == key);
+        let (xyz, rot) = match (find(&group.position_key), find(&group.rotation_key)) {
+            (Some(x), Some(r)) => (x, r),
+            _ => {
+                return Err(invalid(
+                    list,
+                    group.name.clone(),
+                    "a pose group needs both its xyz and rot_6d fields relative to be converted",
+                ))
+            }
+        };
+        let ok = matches!(fields[xyz].mapping.component, FieldComponent::Xyz { .. })
+            && matches!(fields[rot].mapping.component, FieldComponent::Rot6d { .. });
+        if !ok {
+            return Err(invalid(list, group.name.clone(), "position_key must be an xyz field and rotation_key a rot_6d field"));
+        }
+        if !groups.iter().any(|g: &RelativePoseGroup| g.xyz == xyz) {
+            groups.push(RelativePoseGroup { xyz, rot });
+        }
+    }
+    Ok(groups)
+}
+
+/// Every robot named by an action pose field needs both xyz and rot_6d to form an action pose.
+fn check_output_poses(fields: &[LowdimField]) -> Result<()> {
+    for f in fields {
+        let (robot, want_rot) = match &f.mapping.component {
+            FieldComponent::Xyz { robot } => (robot, true),
+            FieldComponent::Rot6d { robot } => (robot, false),
+            FieldComponent::Gripper { .. } => continue,
+        };
+        let has = fields.iter().any(|g| match &g.mapping.component {
+            FieldComponent::Rot6d { robot: r } if want_rot => r == robot,
+            FieldComponent::Xyz { robot: r } if !want_rot => r == robot,
+            _ => false,
+        });
+        if !has {
+            return Err(invalid("action_fields", f.mapping.field.clone(), "pose needs both xyz and rot_6d action fields"));
+        }
+    }
+    Ok(())
+}
