@@ -129,17 +129,21 @@ pub fn pil_lanczos_resize(img: &RgbImage, new_w: u32, new_h: u32) -> RgbImage {
     let taps = pil_taps(h, nh);
     let mut out = vec![0u8; nh * nw * 3];
     let stride = nw * 3;
+    // Integer sums are exact, so accumulating tap-major over a whole row is the same as
+    // Pillow's per-pixel loop, and vectorizes.
+    let mut acc = vec![0i32; stride];
     for yy in 0..nh {
         let k = &taps.weights[yy * taps.ksize..];
         let y0 = taps.start[yy];
-        let n = taps.count[yy];
-        let orow = &mut out[yy * stride..(yy + 1) * stride];
-        for (i, o) in orow.iter_mut().enumerate() {
-            let mut acc = 1i32 << (PRECISION_BITS - 1);
-            for (j, &kj) in k.iter().enumerate().take(n) {
-                acc += horiz[(y0 + j) * stride + i] as i32 * kj;
+        acc.fill(1i32 << (PRECISION_BITS - 1));
+        for (j, &kj) in k.iter().enumerate().take(taps.count[yy]) {
+            let row = &horiz[(y0 + j) * stride..(y0 + j + 1) * stride];
+            for (a, &p) in acc.iter_mut().zip(row) {
+                *a += p as i32 * kj;
             }
-            *o = clip8(acc);
+        }
+        for (o, &a) in out[yy * stride..(yy + 1) * stride].iter_mut().zip(&acc) {
+            *o = clip8(a);
         }
     }
     RgbImage::from_parts(new_w, new_h, out)
@@ -193,25 +197,46 @@ fn torch_aa_taps(in_size: usize, out_size: usize) -> Taps<f32> {
 /// One axis of the torch AA kernel over a `[outer, len, inner]` f32 array, resampling `len`.
 fn torch_aa_axis(src: &[f32], outer: usize, len: usize, inner: usize, out_len: usize) -> Vec<f32> {
     let taps = torch_aa_taps(len, out_len);
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU supports FMA, checked just above.
+        return unsafe { torch_aa_axis_fma(src, outer, len, inner, out_len, &taps) };
+    }
+    torch_aa_axis_with(src, outer, len, inner, out_len, &taps)
+}
+
+/// The same loop compiled with hardware FMA; `mul_add` is exact either way, this is only faster
+/// than the software `fmaf` of the baseline target.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "fma")]
+unsafe fn torch_aa_axis_fma(src: &[f32], outer: usize, len: usize, inner: usize, out_len: usize, taps: &Taps<f32>) -> Vec<f32> {
+    torch_aa_axis_with(src, outer, len, inner, out_len, taps)
+}
+
+#[inline(always)]
+fn torch_aa_axis_with(src: &[f32], outer: usize, len: usize, inner: usize, out_len: usize, taps: &Taps<f32>) -> Vec<f32> {
     let mut out = vec![0f32; outer * out_len * inner];
     for o in 0..outer {
-        let base = o * len * inner;
+        let plane = &src[o * len * inner..(o + 1) * len * inner];
         for i in 0..out_len {
             let w = &taps.weights[i * taps.ksize..];
             let x0 = taps.start[i];
             let n = taps.count[i];
             let dst = &mut out[(o * out_len + i) * inner..(o * out_len + i + 1) * inner];
-            for (c, d) in dst.iter_mut().enumerate() {
-                if n == 0 {
-                    *d = 0.0;
-                    continue;
+            if n == 0 {
+                continue;
+            }
+            // Tap-major over a contiguous run: each element still sees src[0]·w0 then FMAs in
+            // tap order, exactly like torch's per-element loop.
+            let first = &plane[x0 * inner..(x0 + 1) * inner];
+            for (d, &s0) in dst.iter_mut().zip(first) {
+                *d = s0 * w[0];
+            }
+            for (j, &wj) in w.iter().enumerate().take(n).skip(1) {
+                let row = &plane[(x0 + j) * inner..(x0 + j + 1) * inner];
+                for (d, &sj) in dst.iter_mut().zip(row) {
+                    *d = sj.mul_add(wj, *d);
                 }
-                let at = |j: usize| src[base + (x0 + j) * inner + c];
-                let mut acc = at(0) * w[0];
-                for (j, &wj) in w.iter().enumerate().take(n).skip(1) {
-                    acc = at(j).mul_add(wj, acc);
-                }
-                *d = acc;
             }
         }
     }
