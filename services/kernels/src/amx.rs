@@ -13,33 +13,43 @@
 //! - **Panel**: A converted with `VCVTNE2PS2BF16` (see [`crate::avx512`]) straight into tile order: row
 //!   tile `i`, k-tile `t` is 1 KiB at `(i·k_tiles + t)·1 KiB`, rows past `m` zero. Tile loads then
 //!   read contiguous 64-byte lines with no cache-set conflicts, whatever `k` is.
-//! - **Edges**: W is zero-padded to 16 columns and 32 `k`. C tiles fully inside `out` are loaded and
-//!   stored in place (stride `n·4` bytes); edge tiles go through a 16×16 staging tile, of which only the
-//!   valid rows and columns are copied in and back.
-//! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the two A tiles of a row pair, 32 KiB, stay
-//!   in L1 while the B strips of the column block stream from L2), columns in blocks of [`NC_STRIPS`]
-//!   strips (the B block, 512 KiB, stays in L2 across all row pairs of the panel). The first `k` block
-//!   starts from zero tiles unless accumulating; later blocks reload the partial sums from `out`.
+//! - **Accumulators**: C lives in a per-thread block of tiles (row tile `i`, strip `j` at
+//!   `(i·strips + j)·1 KiB`) for one column block, copied out to `out` once at the end (and in first
+//!   when accumulating). Tile loads and stores then always cover whole, 64-byte aligned lines: on the
+//!   development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns instead of ~2.5 ns,
+//!   and `out` (row stride `n·4`, allocator alignment) gives no such guarantee. Edges need no special
+//!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
+//!   clips to `m × n`.
+//! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles, so the two A tiles of a row pair over one
+//!   block (16 KiB) stay in L1 while the B strips of the column block stream from L2; columns in blocks
+//!   of [`NC_STRIPS`] strips (B block 256 KiB, accumulators up to 1 MiB for [`Amx::MC`] rows, both
+//!   L2-resident). The first `k` block starts from zeroed tiles unless accumulating. Tile operand loads
+//!   do not overlap well with `TDPBF16PS` on the tiles they refill (tiles are not renamed), so the
+//!   kernel reaches about 1–1.3 TFLOP/s per core on large shapes against ~3.1 for back-to-back
+//!   `TDPBF16PS` alone; the rest goes to loads of A/B/C tiles from L1/L2.
 
 use crate::avx512::convert_chunks;
+use crate::buffer::{give_back, take, Slot};
 use crate::driver::Kernel;
 use crate::pack::{PackedWeight, KTILE, STRIP};
 use std::arch::asm;
 
 /// k-tiles (32 deep) per cache block.
-const KC_TILES: usize = 16;
+const KC_TILES: usize = 8;
 /// Strips per column block.
 const NC_STRIPS: usize = 32;
 /// bf16 elements in one 16 × 64-byte tile.
 const TILE_ELEMS: usize = 16 * KTILE;
 /// Bytes per tile row: the stride of every panel and weight tile.
 const TILE_ROW_BYTES: usize = 64;
+/// Bytes in one tile.
+const TILE_BYTES: usize = 1024;
 
 /// The AMX kernel.
 pub(crate) struct Amx;
 
 impl Kernel for Amx {
-    const MC: usize = 256;
+    const MC: usize = 512;
 
     fn panel_bytes(rows: usize, k_pad: usize) -> usize {
         rows.next_multiple_of(16) * k_pad * 2
@@ -128,18 +138,6 @@ impl TileConfig {
     }
 }
 
-/// Staging for C tiles that overhang `out` (16 × 16 f32 each).
-#[repr(C, align(64))]
-struct Staging([[f32; 256]; 4]);
-
-/// Where a C tile is loaded from and stored to.
-#[derive(Clone, Copy)]
-struct CTile {
-    ptr: *mut f32,
-    /// Row stride in bytes.
-    stride: usize,
-}
-
 macro_rules! tile_load {
     ($t:literal, $ptr:expr, $stride:expr) => {
         asm!(concat!("tileloadd tmm", $t, ", [{p} + {s}*1]"), p = in(reg) $ptr, s = in(reg) $stride,
@@ -181,12 +179,12 @@ unsafe fn compute_block(
     s1: usize,
     accumulate: bool,
 ) {
-    let n = w.n();
     let k_tiles = w.k_pad() / KTILE;
     let row_tiles = rows.div_ceil(16);
     let wbase = w.data().as_ptr();
+    let mut accum = take(Slot::Accum, row_tiles * NC_STRIPS * TILE_BYTES);
+    let acc = accum.as_mut_ptr().cast::<f32>();
     let cfg = TileConfig::full_tiles();
-    let mut staging = Staging([[0.0; 256]; 4]);
     // SAFETY: `cfg` is a valid palette-1 configuration, 64-byte aligned, alive for the instruction.
     unsafe {
         asm!("ldtilecfg [{c}]", c = in(reg) &cfg as *const TileConfig, options(nostack, preserves_flags, readonly))
@@ -194,6 +192,14 @@ unsafe fn compute_block(
 
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
+        let block = AccumBlock {
+            acc,
+            strips: ne - nb,
+        };
+        if accumulate {
+            // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
+            unsafe { block.load_from(out, w.n(), rows, nb) };
+        }
         for kb in (0..k_tiles).step_by(KC_TILES) {
             let kcount = KC_TILES.min(k_tiles - kb);
             let load = accumulate || kb > 0;
@@ -201,90 +207,104 @@ unsafe fn compute_block(
                 let two_rows = ti + 1 < row_tiles;
                 for sj in (nb..ne).step_by(2) {
                     let two_cols = sj + 1 < ne;
-                    // Pointers to the second tile of a pair may lie past the data when that tile is
-                    // absent; they are formed with wrapping_add and never dereferenced then.
+                    // The second tile of a pair may lie past the data when that tile is absent; such
+                    // pointers are formed with wrapping_add and never dereferenced.
                     let a0 = panel.wrapping_add((ti * k_tiles + kb) * TILE_ELEMS);
-                    let a1 = a0.wrapping_add(k_tiles * TILE_ELEMS);
                     let b0 = wbase.wrapping_add((sj * k_tiles + kb) * TILE_ELEMS);
-                    let b1 = b0.wrapping_add(k_tiles * TILE_ELEMS);
-                    let mut c = [CTile {
-                        ptr: std::ptr::null_mut(),
-                        stride: 0,
-                    }; 4];
-                    let mut edge = [None::<(usize, usize, usize, usize)>; 4];
-                    for (idx, (dr, dc)) in [(0, 0), (0, 1), (1, 0), (1, 1)].into_iter().enumerate()
-                    {
-                        if (dr == 1 && !two_rows) || (dc == 1 && !two_cols) {
-                            continue;
-                        }
-                        let row0 = (ti + dr) * 16;
-                        let col0 = (sj + dc) * STRIP;
-                        let (vr, vc) = ((rows - row0).min(16), (n - col0).min(STRIP));
-                        if vr == 16 && vc == STRIP {
-                            c[idx] = CTile {
-                                ptr: out.wrapping_add(row0 * n + col0),
-                                stride: n * 4,
-                            };
-                        } else {
-                            let tile = &mut staging.0[idx];
-                            if load {
-                                for r in 0..vr {
-                                    // SAFETY: rows row0..row0+vr and columns col0..col0+vc are inside
-                                    // `out`'s block and this task's strips.
-                                    let src = unsafe {
-                                        std::slice::from_raw_parts(
-                                            out.add((row0 + r) * n + col0),
-                                            vc,
-                                        )
-                                    };
-                                    tile[r * 16..r * 16 + vc].copy_from_slice(src);
-                                }
-                            }
-                            c[idx] = CTile {
-                                ptr: tile.as_mut_ptr(),
-                                stride: 64,
-                            };
-                            edge[idx] = Some((row0, col0, vr, vc));
-                        }
-                    }
                     let ops = Micro {
                         a0,
-                        a1,
+                        a1: a0.wrapping_add(k_tiles * TILE_ELEMS),
                         b0,
-                        b1,
+                        b1: b0.wrapping_add(k_tiles * TILE_ELEMS),
+                        c: [
+                            block.tile(ti, sj - nb),
+                            block.tile(ti, sj + 1 - nb),
+                            block.tile(ti + 1, sj - nb),
+                            block.tile(ti + 1, sj + 1 - nb),
+                        ],
                         k_tiles: kcount,
                         load,
                     };
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
-                    // flags enable; C pointers address 16 full rows of 64 bytes (in `out` or staging).
+                    // flags enable, and so do the accumulator tiles (1 KiB each, 64-byte aligned).
                     unsafe {
                         match (two_rows, two_cols) {
-                            (true, true) => micro::<true, true>(&ops, &c),
-                            (true, false) => micro::<true, false>(&ops, &c),
-                            (false, true) => micro::<false, true>(&ops, &c),
-                            (false, false) => micro::<false, false>(&ops, &c),
-                        }
-                    }
-                    for (idx, e) in edge.iter().enumerate() {
-                        if let Some((row0, col0, vr, vc)) = *e {
-                            for r in 0..vr {
-                                // SAFETY: as for the copy-in above.
-                                let dst = unsafe {
-                                    std::slice::from_raw_parts_mut(
-                                        out.add((row0 + r) * n + col0),
-                                        vc,
-                                    )
-                                };
-                                dst.copy_from_slice(&staging.0[idx][r * 16..r * 16 + vc]);
-                            }
+                            (true, true) => micro::<true, true>(&ops),
+                            (true, false) => micro::<true, false>(&ops),
+                            (false, true) => micro::<false, true>(&ops),
+                            (false, false) => micro::<false, false>(&ops),
                         }
                     }
                 }
             }
         }
+        // SAFETY: as for `load_from`.
+        unsafe { block.store_to(out, w.n(), rows, nb) };
     }
     // SAFETY: releases the tile state configured above; no tile is used after this.
     unsafe { asm!("tilerelease", options(nostack, preserves_flags, nomem)) };
+    give_back(Slot::Accum, accum);
+}
+
+/// The C tiles of one column block: tile (row tile i, strip j) is 16×16 f32 at `(i·strips + j)·1 KiB`.
+/// Tile loads and stores then always hit whole, aligned cache lines, whatever `out`'s alignment and `n`.
+struct AccumBlock {
+    acc: *mut f32,
+    strips: usize,
+}
+
+impl AccumBlock {
+    /// Start of tile (i, j); may point past the block for tiles the shape flags disable.
+    fn tile(&self, i: usize, j: usize) -> *mut f32 {
+        self.acc.wrapping_add((i * self.strips + j) * 256)
+    }
+
+    /// Copies the valid part of `out` (rows `..rows`, strips `s0..s0+strips`) into the tiles.
+    ///
+    /// # Safety
+    /// `out` valid for `rows` rows of `n` floats; the accumulator holds `row_tiles × strips` tiles.
+    unsafe fn load_from(&self, out: *const f32, n: usize, rows: usize, s0: usize) {
+        for r in 0..rows {
+            for j in 0..self.strips {
+                let col0 = (s0 + j) * STRIP;
+                let (src, dst) = (
+                    out.wrapping_add(r * n + col0),
+                    self.tile(r / 16, j).wrapping_add((r % 16) * 16),
+                );
+                // SAFETY: row r, columns col0..col0+width are inside `out`; the tile row is inside tile
+                // (r/16, j) of the accumulator. A constant length lets full strips copy inline.
+                unsafe {
+                    match n - col0 {
+                        w if w >= STRIP => std::ptr::copy_nonoverlapping(src, dst, STRIP),
+                        w => std::ptr::copy_nonoverlapping(src, dst, w),
+                    }
+                }
+            }
+        }
+    }
+
+    /// Copies the tiles' valid part back to `out`.
+    ///
+    /// # Safety
+    /// As [`AccumBlock::load_from`], with `out` writable.
+    unsafe fn store_to(&self, out: *mut f32, n: usize, rows: usize, s0: usize) {
+        for r in 0..rows {
+            for j in 0..self.strips {
+                let col0 = (s0 + j) * STRIP;
+                let (src, dst) = (
+                    self.tile(r / 16, j).wrapping_add((r % 16) * 16),
+                    out.wrapping_add(r * n + col0),
+                );
+                // SAFETY: as in `load_from`, in the other direction.
+                unsafe {
+                    match n - col0 {
+                        w if w >= STRIP => std::ptr::copy_nonoverlapping(src, dst, STRIP),
+                        w => std::ptr::copy_nonoverlapping(src, dst, w),
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// A and B operands of one register block.
@@ -293,6 +313,8 @@ struct Micro {
     a1: *const u16,
     b0: *const u16,
     b1: *const u16,
+    /// Accumulator tiles C00, C01, C10, C11.
+    c: [*mut f32; 4],
     k_tiles: usize,
     load: bool,
 }
@@ -304,19 +326,20 @@ struct Micro {
 /// Tiles configured by [`TileConfig::full_tiles`]; every enabled A/B tile readable as `k_tiles`
 /// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes at its stride.
 #[inline(always)]
-unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro, c: &[CTile; 4]) {
+unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;
+    let c = &k.c;
     // SAFETY: the contract above covers every tile access; tile registers are not Rust state.
     unsafe {
         if k.load {
-            tile_load!("0", c[0].ptr, c[0].stride);
+            tile_load!("0", c[0], row);
             if COLS2 {
-                tile_load!("1", c[1].ptr, c[1].stride);
+                tile_load!("1", c[1], row);
             }
             if ROWS2 {
-                tile_load!("2", c[2].ptr, c[2].stride);
+                tile_load!("2", c[2], row);
                 if COLS2 {
-                    tile_load!("3", c[3].ptr, c[3].stride);
+                    tile_load!("3", c[3], row);
                 }
             }
         } else {
@@ -342,14 +365,14 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro, c: &[CTile; 4])
                 }
             }
         }
-        tile_store!("0", c[0].ptr, c[0].stride);
+        tile_store!("0", c[0], row);
         if COLS2 {
-            tile_store!("1", c[1].ptr, c[1].stride);
+            tile_store!("1", c[1], row);
         }
         if ROWS2 {
-            tile_store!("2", c[2].ptr, c[2].stride);
+            tile_store!("2", c[2], row);
             if COLS2 {
-                tile_store!("3", c[3].ptr, c[3].stride);
+                tile_store!("3", c[3], row);
             }
         }
     }

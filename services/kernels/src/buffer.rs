@@ -66,23 +66,41 @@ impl AlignedBuf {
 }
 
 thread_local! {
-    /// One panel per thread, reused across calls. Taken out while in use, so a product that re-enters
-    /// the kernels on the same thread (rayon work stealing) simply allocates its own.
+    /// One activation panel per thread, reused across calls. Taken out while in use, so a product that
+    /// re-enters the kernels on the same thread (rayon work stealing) simply allocates its own.
     static PANEL: Cell<AlignedBuf> = Cell::new(AlignedBuf::default());
+    /// One accumulator block per thread (the AMX kernel's C tiles), reused the same way.
+    static ACCUM: Cell<AlignedBuf> = Cell::new(AlignedBuf::default());
 }
 
-/// Borrows this thread's cached panel buffer with room for `bytes` bytes.
-pub(crate) fn take_panel(bytes: usize) -> AlignedBuf {
-    let mut buf = PANEL.with(|p| p.take());
+/// Which per-thread buffer to borrow.
+#[derive(Clone, Copy)]
+pub(crate) enum Slot {
+    /// The converted activation block.
+    Panel,
+    /// The AMX kernel's accumulator tiles.
+    Accum,
+}
+
+fn with_slot<R>(slot: Slot, f: impl FnOnce(&Cell<AlignedBuf>) -> R) -> R {
+    match slot {
+        Slot::Panel => PANEL.with(f),
+        Slot::Accum => ACCUM.with(f),
+    }
+}
+
+/// Borrows this thread's cached buffer for `slot` with room for `bytes` bytes.
+pub(crate) fn take(slot: Slot, bytes: usize) -> AlignedBuf {
+    let mut buf = with_slot(slot, |c| c.take());
     buf.reserve_bytes(bytes);
     buf
 }
 
-/// Returns a panel buffer to this thread's cache, keeping the larger of it and whatever is cached.
-pub(crate) fn put_panel(buf: AlignedBuf) {
-    PANEL.with(|p| {
-        let cached = p.take();
-        p.set(if cached.bytes() > buf.bytes() {
+/// Returns a buffer to this thread's cache for `slot`, keeping the larger of it and whatever is cached.
+pub(crate) fn give_back(slot: Slot, buf: AlignedBuf) {
+    with_slot(slot, |c| {
+        let cached = c.take();
+        c.set(if cached.bytes() > buf.bytes() {
             cached
         } else {
             buf

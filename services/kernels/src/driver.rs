@@ -14,7 +14,7 @@
 //!   so W streams from memory once in total.
 //! - tiny products run on the calling thread; rayon's fork costs more than they do.
 
-use crate::buffer::{put_panel, take_panel};
+use crate::buffer::{give_back, take, Slot};
 use crate::pack::PackedWeight;
 use rayon::prelude::*;
 
@@ -123,7 +123,7 @@ unsafe fn rows_serial<K: Kernel>(
     accumulate: bool,
 ) {
     let (n, k, k_pad) = (w.n(), w.k(), w.k_pad());
-    let mut panel = take_panel(K::panel_bytes(K::MC.min(m), k_pad));
+    let mut panel = take(Slot::Panel, K::panel_bytes(K::MC.min(m), k_pad));
     for (out, a) in out.chunks_mut(K::MC * n).zip(a.chunks(K::MC * k)) {
         let rows = a.len() / k;
         // SAFETY: the panel holds panel_bytes(MC ≥ rows) bytes from the aligned cache; this thread
@@ -141,7 +141,7 @@ unsafe fn rows_serial<K: Kernel>(
             );
         }
     }
-    put_panel(panel);
+    give_back(Slot::Panel, panel);
 }
 
 /// One row block: panel converted once (in parallel when large), strips split across threads.
@@ -157,7 +157,7 @@ unsafe fn block_split_strips<K: Kernel>(
     threads: usize,
 ) {
     let (k, k_pad) = (w.k(), w.k_pad());
-    let mut panel = take_panel(K::panel_bytes(rows, k_pad));
+    let mut panel = take(Slot::Panel, K::panel_bytes(rows, k_pad));
     let panel_ptr = PanelPtr(panel.as_mut_ptr());
     let row_tiles = rows.div_ceil(16);
     let convert_tasks = threads.min(row_tiles);
@@ -190,7 +190,7 @@ unsafe fn block_split_strips<K: Kernel>(
             unsafe { K::compute(w, panel_ro.get(), rows, out_ptr.get(), s0, s1, accumulate) };
         }
     });
-    put_panel(panel);
+    give_back(Slot::Panel, panel);
 }
 
 /// The panel as a pointer that may cross to rayon's threads.

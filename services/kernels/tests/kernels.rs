@@ -243,8 +243,8 @@ fn nan_in_one_row_stays_in_that_row_and_subnormals_count_as_zero() {
 #[test]
 fn uneven_thread_pools_give_the_same_result() {
     let mut rng = Rng(9);
-    // 410 rows split over rows, 100 rows split over columns.
-    for (m, k, n) in [(410, 300, 90), (100, 300, 90)] {
+    // 1100 rows: several row blocks per thread, split over rows; 100 rows: split over columns.
+    for (m, k, n) in [(1100, 300, 90), (100, 300, 90)] {
         let a = rng.vec(m * k);
         let w = rng.vec(n * k);
         for &kind in &available_kernels() {
