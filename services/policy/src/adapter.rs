@@ -36,7 +36,9 @@ use crate::gripper::{GripperDebouncer, GripperDecision};
 use crate::images::{center_crop, resize_and_crop_image, RgbImage};
 use crate::normalizer::WindowShape;
 use crate::observation::{ArmPose, FieldComponent, Observation, PosesAndGrippers};
-use crate::poses::{inverse_lu, pose_to_absolute, pose_to_relative, rot6d_to_matrix, to_pose_matrix};
+use crate::poses::{
+    inverse_lu, pose_to_absolute, pose_to_relative, rot6d_to_matrix, to_pose_matrix,
+};
 use crate::processor::PixelValues;
 use crate::prompt::{render_prompt, Prompt};
 use crate::spec::{LowdimField, PolicySpec, RelativePoseGroup, TextPipeline};
@@ -102,6 +104,9 @@ pub struct StepOutput {
     pub replan: Option<ReplanRecord>,
 }
 
+/// The xyz and rot_6d of one robot's action, gathered field by field.
+type PoseParts = (Option<[f64; 3]>, Option<[f64; 6]>);
+
 #[derive(Debug, Clone)]
 struct Frame {
     image: RgbImage,
@@ -146,7 +151,13 @@ fn arr<const N: usize>(v: &[f64]) -> [f64; N] {
 impl PolicySession {
     /// A session that resets from its first observation.
     pub fn new(spec: Arc<PolicySpec>) -> Self {
-        Self { spec, state: None, should_reset: true, counter: 0, language_instruction: "Do the task".into() }
+        Self {
+            spec,
+            state: None,
+            should_reset: true,
+            counter: 0,
+            language_instruction: "Do the task".into(),
+        }
     }
 
     /// `reset_batch` for this client: the next step resets from its observation, and the
@@ -195,12 +206,19 @@ impl PolicySession {
     pub fn remaining_actions_in_buffer(&self) -> (usize, usize) {
         let mask = self.action_buffer_mask();
         let start = self.spec.past.min(mask.len());
-        (mask[start..].iter().filter(|&&m| m).count(), mask.len() - start)
+        (
+            mask[start..].iter().filter(|&&m| m).count(),
+            mask.len() - start,
+        )
     }
 
     /// Runs one policy step. `model` receives the inputs at a replan and returns the normalized
     /// chunk [T, A] (row-major, past rows included).
-    pub fn step<F, E>(&mut self, obs: &Observation, mut model: F) -> std::result::Result<StepOutput, StepError<E>>
+    pub fn step<F, E>(
+        &mut self,
+        obs: &Observation,
+        mut model: F,
+    ) -> std::result::Result<StepOutput, StepError<E>>
     where
         F: FnMut(ModelInputs) -> std::result::Result<Vec<f32>, E>,
     {
@@ -218,7 +236,8 @@ impl PolicySession {
         let mut replan = None;
         if replanned {
             let mut next = state.clone();
-            let (inputs, reference, lowdim) = next.model_inputs(&spec, obs, &self.language_instruction)?;
+            let (inputs, reference, lowdim) =
+                next.model_inputs(&spec, obs, &self.language_instruction)?;
             let chunk = model(inputs).map_err(StepError::Model)?;
             next.update_action(&spec, &chunk)?;
             replan = Some(ReplanRecord {
@@ -231,7 +250,13 @@ impl PolicySession {
         }
         let (action, gripper_decisions) = state.step_action(&spec);
         self.counter += 1;
-        Ok(StepOutput { action, replanned, open_loop_counter: self.counter, gripper_decisions, replan })
+        Ok(StepOutput {
+            action,
+            replanned,
+            open_loop_counter: self.counter,
+            gripper_decisions,
+            replan,
+        })
     }
 
     fn initial_state(&self, obs: &Observation) -> Result<AdapterState> {
@@ -241,7 +266,17 @@ impl PolicySession {
         let raw: BTreeMap<String, Frame> = spec
             .cameras
             .iter()
-            .filter_map(|c| obs.images.get(c).map(|img| (c.clone(), Frame { image: img.clone(), processed: false })))
+            .filter_map(|c| {
+                obs.images.get(c).map(|img| {
+                    (
+                        c.clone(),
+                        Frame {
+                            image: img.clone(),
+                            processed: false,
+                        },
+                    )
+                })
+            })
             .collect();
         let t = spec.action_timesteps();
         let mut state = AdapterState {
@@ -271,7 +306,13 @@ impl AdapterState {
                 let (w, h) = spec.resize_size;
                 let resized = resize_and_crop_image(img, w, h, spec.resize_method)?;
                 let cropped = center_crop(&resized, spec.crop_hw.0, spec.crop_hw.1);
-                frames.insert(cam.clone(), Frame { image: cropped, processed: true });
+                frames.insert(
+                    cam.clone(),
+                    Frame {
+                        image: cropped,
+                        processed: true,
+                    },
+                );
             }
         }
         self.proprio_buffer.push(proprio);
@@ -292,7 +333,8 @@ impl AdapterState {
 
     fn update_reference(&mut self, spec: &PolicySpec, obs: &Observation) -> Result<()> {
         for f in spec.action_fields.iter().chain(&spec.proprio_fields) {
-            self.reference.insert(f.mapping.actual.clone(), f.mapping.read(obs)?);
+            self.reference
+                .insert(f.mapping.actual.clone(), f.mapping.read(obs)?);
         }
         Ok(())
     }
@@ -307,22 +349,33 @@ impl AdapterState {
     ) -> Result<Vec<Vec<f32>>> {
         let mut out: Vec<Vec<f32>> = fields
             .iter()
-            .map(|f| buffer.iter().flat_map(|e| e[f.offset..f.offset + f.dim].iter().map(|&v| v as f32)).collect())
+            .map(|f| {
+                buffer
+                    .iter()
+                    .flat_map(|e| e[f.offset..f.offset + f.dim].iter().map(|&v| v as f32))
+                    .collect()
+            })
             .collect();
         for g in groups {
             let (fx, fr) = (&fields[g.xyz], &fields[g.rot]);
             let reference = |key: &str| {
-                self.reference.get(key).ok_or_else(|| PolicyError::MissingObservation {
-                    kind: "reference",
-                    name: key.into(),
-                    field: fx.mapping.field.clone(),
-                })
+                self.reference
+                    .get(key)
+                    .ok_or_else(|| PolicyError::MissingObservation {
+                        kind: "reference",
+                        name: key.into(),
+                        field: fx.mapping.field.clone(),
+                    })
             };
-            let ref_pose = to_pose_matrix(&arr(reference(&fx.mapping.actual)?), &arr(reference(&fr.mapping.actual)?));
+            let ref_pose = to_pose_matrix(
+                &arr(reference(&fx.mapping.actual)?),
+                &arr(reference(&fr.mapping.actual)?),
+            );
             let ref_inv = inverse_lu(&ref_pose)?;
             let (mut xs, mut rs) = (Vec::new(), Vec::new());
             for e in buffer {
-                let (x, r) = pose_to_relative(&arr(&e[fx.offset..]), &arr(&e[fr.offset..]), &ref_inv);
+                let (x, r) =
+                    pose_to_relative(&arr(&e[fx.offset..]), &arr(&e[fr.offset..]), &ref_inv);
                 xs.extend(x.iter().map(|&v| v as f32));
                 rs.extend(r.iter().map(|&v| v as f32));
             }
@@ -338,18 +391,46 @@ impl AdapterState {
         spec: &PolicySpec,
         obs: &Observation,
         instruction: &str,
-    ) -> Result<(ModelInputs, BTreeMap<String, Vec<f64>>, Vec<(String, Vec<f32>)>)> {
+    ) -> Result<(
+        ModelInputs,
+        BTreeMap<String, Vec<f64>>,
+        Vec<(String, Vec<f32>)>,
+    )> {
         self.update_reference(spec, obs)?;
-        let actions_raw = self.stack_fields(&self.action_buffer, &spec.action_fields, &spec.action_groups)?;
-        let proprio_raw = self.stack_fields(&self.proprio_buffer, &spec.proprio_fields, &spec.proprio_groups)?;
+        let actions_raw = self.stack_fields(
+            &self.action_buffer,
+            &spec.action_fields,
+            &spec.action_groups,
+        )?;
+        let proprio_raw = self.stack_fields(
+            &self.proprio_buffer,
+            &spec.proprio_fields,
+            &spec.proprio_groups,
+        )?;
         let t = self.action_buffer.len();
         let p = self.proprio_buffer.len();
         let normalize = spec.data.normalization.enabled;
         let anchor = Some(spec.past);
         let norm = |f: &LowdimField, raw: &[f32], steps: usize| -> Result<Vec<f32>> {
             let name = &f.mapping.field;
-            if normalize && spec.normalizer.params().include_fields.iter().any(|i| i == name) {
-                spec.normalizer.normalize(name, raw, WindowShape { batch: 1, timesteps: steps, dim: f.dim }, anchor)
+            if normalize
+                && spec
+                    .normalizer
+                    .params()
+                    .include_fields
+                    .iter()
+                    .any(|i| i == name)
+            {
+                spec.normalizer.normalize(
+                    name,
+                    raw,
+                    WindowShape {
+                        batch: 1,
+                        timesteps: steps,
+                        dim: f.dim,
+                    },
+                    anchor,
+                )
             } else {
                 Ok(raw.to_vec())
             }
@@ -373,10 +454,15 @@ impl AdapterState {
         let pixel_values = spec.image_processor.process(&images)?;
         let (prompt_text, input_ids) = match &spec.text {
             TextPipeline::Tokenize(pp) => {
-                let Prompt { text, input_ids, .. } = pp.build(images.len(), instruction)?;
+                let Prompt {
+                    text, input_ids, ..
+                } = pp.build(images.len(), instruction)?;
                 (text, input_ids)
             }
-            TextPipeline::RenderOnly(tmpl) => (render_prompt(tmpl.as_ref(), images.len(), instruction)?, Vec::new()),
+            TextPipeline::RenderOnly(tmpl) => (
+                render_prompt(tmpl.as_ref(), images.len(), instruction)?,
+                Vec::new(),
+            ),
         };
         let lowdim = spec
             .action_fields
@@ -404,15 +490,32 @@ impl AdapterState {
     fn images_for_processor(&self, spec: &PolicySpec) -> (Vec<RgbImage>, Vec<ImageSlot>) {
         let mut found: Vec<(ImageSlot, Option<RgbImage>)> = Vec::new();
         for slot in &spec.image_slots {
-            let frame = self.image_buffer.get(slot.buffer_index).and_then(|f| f.get(&slot.camera));
+            let frame = self
+                .image_buffer
+                .get(slot.buffer_index)
+                .and_then(|f| f.get(&slot.camera));
             match frame {
-                Some(fr) => found.push((ImageSlot { name: slot.name.clone(), processed: fr.processed }, Some(fr.image.clone()))),
-                None if spec.data.pad_missing_images => found.push((ImageSlot { name: slot.name.clone(), processed: false }, None)),
+                Some(fr) => found.push((
+                    ImageSlot {
+                        name: slot.name.clone(),
+                        processed: fr.processed,
+                    },
+                    Some(fr.image.clone()),
+                )),
+                None if spec.data.pad_missing_images => found.push((
+                    ImageSlot {
+                        name: slot.name.clone(),
+                        processed: false,
+                    },
+                    None,
+                )),
                 None => {}
             }
         }
         // Padded slots get zeros shaped like the first present image, as the reference does.
-        let pad = found.iter().find_map(|(_, img)| img.as_ref().map(|i| (i.width(), i.height())));
+        let pad = found
+            .iter()
+            .find_map(|(_, img)| img.as_ref().map(|i| (i.width(), i.height())));
         let mut images = Vec::with_capacity(found.len());
         let mut slots = Vec::with_capacity(found.len());
         for (slot, img) in found {
@@ -431,7 +534,11 @@ impl AdapterState {
         let a = spec.action_dim;
         let t = self.action_buffer.len();
         if chunk.is_empty() || chunk.len() % a != 0 || chunk.len() / a > t {
-            return Err(PolicyError::BadModelOutput { actual: chunk.len(), action_dim: a, max_timesteps: t });
+            return Err(PolicyError::BadModelOutput {
+                actual: chunk.len(),
+                action_dim: a,
+                max_timesteps: t,
+            });
         }
         let t_out = chunk.len() / a;
         let missing = t - t_out;
@@ -443,24 +550,43 @@ impl AdapterState {
         // Denormalize each field's slice in f32, then widen to f64.
         let mut fields: Vec<Vec<f64>> = Vec::with_capacity(spec.action_fields.len());
         for f in &spec.action_fields {
-            let slice: Vec<f32> = full.chunks_exact(a).flat_map(|row| row[f.offset..f.offset + f.dim].iter().copied()).collect();
-            let shape = WindowShape { batch: 1, timesteps: t, dim: f.dim };
-            let d = spec.normalizer.denormalize(&f.mapping.field, &slice, shape, Some(spec.past))?;
+            let slice: Vec<f32> = full
+                .chunks_exact(a)
+                .flat_map(|row| row[f.offset..f.offset + f.dim].iter().copied())
+                .collect();
+            let shape = WindowShape {
+                batch: 1,
+                timesteps: t,
+                dim: f.dim,
+            };
+            let d =
+                spec.normalizer
+                    .denormalize(&f.mapping.field, &slice, shape, Some(spec.past))?;
             fields.push(d.into_iter().map(f64::from).collect());
         }
         for g in &spec.action_groups {
             let (fx, fr) = (&spec.action_fields[g.xyz], &spec.action_fields[g.rot]);
             let get = |key: &str| {
-                self.reference.get(key).ok_or_else(|| PolicyError::MissingObservation {
-                    kind: "reference",
-                    name: key.into(),
-                    field: fx.mapping.field.clone(),
-                })
+                self.reference
+                    .get(key)
+                    .ok_or_else(|| PolicyError::MissingObservation {
+                        kind: "reference",
+                        name: key.into(),
+                        field: fx.mapping.field.clone(),
+                    })
             };
-            let (rx, rr) = (arr::<3>(get(&fx.mapping.actual)?), arr::<6>(get(&fr.mapping.actual)?));
+            let (rx, rr) = (
+                arr::<3>(get(&fx.mapping.actual)?),
+                arr::<6>(get(&fr.mapping.actual)?),
+            );
             let (mut xs, mut rs) = (Vec::with_capacity(3 * t), Vec::with_capacity(6 * t));
             for ti in 0..t {
-                let (x, r) = pose_to_absolute(&arr(&fields[g.xyz][ti * 3..]), &arr(&fields[g.rot][ti * 6..]), &rx, &rr);
+                let (x, r) = pose_to_absolute(
+                    &arr(&fields[g.xyz][ti * 3..]),
+                    &arr(&fields[g.rot][ti * 6..]),
+                    &rx,
+                    &rr,
+                );
                 xs.extend(x);
                 rs.extend(r);
             }
@@ -471,7 +597,8 @@ impl AdapterState {
             .map(|ti| {
                 let mut e = vec![0.0; a];
                 for (f, vals) in spec.action_fields.iter().zip(&fields) {
-                    e[f.offset..f.offset + f.dim].copy_from_slice(&vals[ti * f.dim..(ti + 1) * f.dim]);
+                    e[f.offset..f.offset + f.dim]
+                        .copy_from_slice(&vals[ti * f.dim..(ti + 1) * f.dim]);
                 }
                 e
             })
@@ -494,14 +621,17 @@ impl AdapterState {
         let mut decisions = Vec::new();
         for f in &spec.action_fields {
             if matches!(f.mapping.component, FieldComponent::Gripper { .. }) {
-                if let Some(d) = self.gripper.debounce(&f.mapping.absolute, current[f.offset]) {
+                if let Some(d) = self
+                    .gripper
+                    .debounce(&f.mapping.absolute, current[f.offset])
+                {
                     current[f.offset] = d.snapped;
                     decisions.push(d);
                 }
             }
         }
         let mut out = PosesAndGrippers::default();
-        let mut partial: BTreeMap<&str, (Option<[f64; 3]>, Option<[f64; 6]>)> = BTreeMap::new();
+        let mut partial: BTreeMap<&str, PoseParts> = BTreeMap::new();
         for f in &spec.action_fields {
             let v = &current[f.offset..f.offset + f.dim];
             match &f.mapping.component {
@@ -509,13 +639,21 @@ impl AdapterState {
                     out.grippers.insert(gripper.clone(), v[0]);
                 }
                 FieldComponent::Xyz { robot } => partial.entry(robot).or_default().0 = Some(arr(v)),
-                FieldComponent::Rot6d { robot } => partial.entry(robot).or_default().1 = Some(arr(v)),
+                FieldComponent::Rot6d { robot } => {
+                    partial.entry(robot).or_default().1 = Some(arr(v))
+                }
             }
         }
         for (robot, parts) in partial {
             // The spec guarantees both parts exist for every robot.
             if let (Some(translation), Some(rot)) = parts {
-                out.poses.insert(robot.to_string(), ArmPose { translation, rotation: rot6d_to_matrix(&rot) });
+                out.poses.insert(
+                    robot.to_string(),
+                    ArmPose {
+                        translation,
+                        rotation: rot6d_to_matrix(&rot),
+                    },
+                );
             }
         }
         (out, decisions)

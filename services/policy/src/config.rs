@@ -22,25 +22,39 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 use serde::Deserialize;
 
 use crate::error::{PolicyError, Result};
-use crate::images::ResizeMethod;
+use crate::images::{ResizeMethod, MAX_IMAGE_SIDE};
 
 /// Largest YAML config accepted; real ones are a few kilobytes.
 pub const MAX_CONFIG_BYTES: u64 = 16 << 20;
 /// Largest stats.json accepted; T-Digest states can make real files large.
 pub const MAX_STATS_BYTES: u64 = 512 << 20;
+/// Largest lowdim window (past + 1 + future) accepted; presets use 11 or 16.
+pub const MAX_LOWDIM_TIMESTEPS: usize = 1024;
+/// Largest image timestep span accepted; presets use 2 (t−1, t0).
+pub const MAX_IMAGE_TIMESTEPS: usize = 64;
 
 /// Reads a whole file after checking its size against `limit`.
 pub(crate) fn read_limited(path: &Path, limit: u64) -> Result<String> {
-    let io = |source| PolicyError::Io { path: path.to_path_buf(), source };
+    let io = |source| PolicyError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let size = std::fs::metadata(path).map_err(io)?.len();
     if size > limit {
-        return Err(PolicyError::FileTooLarge { path: path.to_path_buf(), size, limit });
+        return Err(PolicyError::FileTooLarge {
+            path: path.to_path_buf(),
+            size,
+            limit,
+        });
     }
     std::fs::read_to_string(path).map_err(io)
 }
 
 fn config_err(file: &str, err: impl fmt::Display) -> PolicyError {
-    PolicyError::Config { file: file.to_string(), message: err.to_string() }
+    PolicyError::Config {
+        file: file.to_string(),
+        message: err.to_string(),
+    }
 }
 
 /// How one field's center and scale are derived from its statistics.
@@ -152,7 +166,10 @@ where
         fn visit_unit<E: de::Error>(self) -> std::result::Result<Self::Value, E> {
             Ok(Vec::new())
         }
-        fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> std::result::Result<Self::Value, A::Error> {
+        fn visit_map<A: MapAccess<'de>>(
+            self,
+            mut map: A,
+        ) -> std::result::Result<Self::Value, A::Error> {
             let mut out = Vec::new();
             while let Some((k, v)) = map.next_entry::<String, T>()? {
                 out.push((k, v));
@@ -263,13 +280,18 @@ impl RoboticsDataParams {
     pub fn from_yaml_str(text: &str, file: &str) -> Result<Self> {
         let doc: serde_yaml::Value = serde_yaml::from_str(text).map_err(|e| config_err(file, e))?;
         let (section, label) = match &doc {
-            serde_yaml::Value::Mapping(m) if !m.contains_key("action_fields") => match m.get("data") {
-                Some(data @ serde_yaml::Value::Mapping(_)) => (data.clone(), format!("{file}: data")),
-                _ => (doc.clone(), file.to_string()),
-            },
+            serde_yaml::Value::Mapping(m) if !m.contains_key("action_fields") => {
+                match m.get("data") {
+                    Some(data @ serde_yaml::Value::Mapping(_)) => {
+                        (data.clone(), format!("{file}: data"))
+                    }
+                    _ => (doc.clone(), file.to_string()),
+                }
+            }
             _ => (doc.clone(), file.to_string()),
         };
-        let mut params: Self = serde_yaml::from_value(section).map_err(|e| config_err(&label, e))?;
+        let mut params: Self =
+            serde_yaml::from_value(section).map_err(|e| config_err(&label, e))?;
         params.finish(&label)?;
         Ok(params)
     }
@@ -304,12 +326,37 @@ impl RoboticsDataParams {
             })?;
         }
         let [h, w] = self.augmentation.image.crop.shape;
-        if h == 0 || w == 0 {
+        if !(1..=MAX_IMAGE_SIDE).contains(&h) || !(1..=MAX_IMAGE_SIDE).contains(&w) {
             return Err(PolicyError::InvalidConfigValue {
                 file: file.to_string(),
                 field: "augmentation.image.crop.shape".into(),
                 value: format!("[{h}, {w}]"),
-                reason: "both sides must be positive".into(),
+                reason: format!("each side must be 1..={MAX_IMAGE_SIDE}"),
+            });
+        }
+        let steps = self.lowdim_past_timesteps as u64 + 1 + self.lowdim_future_timesteps as u64;
+        if steps > MAX_LOWDIM_TIMESTEPS as u64 {
+            return Err(PolicyError::InvalidConfigValue {
+                file: file.to_string(),
+                field: "lowdim_past_timesteps + 1 + lowdim_future_timesteps".into(),
+                value: steps.to_string(),
+                reason: format!("at most {MAX_LOWDIM_TIMESTEPS}"),
+            });
+        }
+        let span = self
+            .image_names
+            .iter()
+            .filter_map(|n| parse_image_name(n))
+            .map(|(_, t)| t);
+        let (lo, hi) = span.fold((i64::MAX, i64::MIN), |(lo, hi), t| (lo.min(t), hi.max(t)));
+        if lo <= hi && (hi > 0 || hi.saturating_sub(lo) >= MAX_IMAGE_TIMESTEPS as i64) {
+            return Err(PolicyError::InvalidConfigValue {
+                file: file.to_string(),
+                field: "image_names".into(),
+                value: format!("timesteps {lo}..={hi}"),
+                reason: format!(
+                    "image timesteps must be <= 0 and span fewer than {MAX_IMAGE_TIMESTEPS}"
+                ),
             });
         }
         Ok(())
@@ -342,44 +389,59 @@ impl PreprocessingConfig {
     /// uses source 0, as the reference does.
     pub fn from_yaml_str(text: &str, file: &str) -> Result<Self> {
         let doc: serde_yaml::Value = serde_yaml::from_str(text).map_err(|e| config_err(file, e))?;
-        let map = doc.as_mapping().ok_or_else(|| config_err(file, "top level is not a mapping"))?;
-        let all_int = !map.is_empty() && map.keys().all(|k| k.as_i64().is_some() || k.as_u64().is_some());
+        let map = doc
+            .as_mapping()
+            .ok_or_else(|| config_err(file, "top level is not a mapping"))?;
+        let all_int = !map.is_empty()
+            && map
+                .keys()
+                .all(|k| k.as_i64().is_some() || k.as_u64().is_some());
         let entry = if all_int {
             let zero = map
                 .iter()
                 .find(|(k, _)| k.as_i64() == Some(0))
                 .map(|(_, v)| v)
-                .ok_or_else(|| PolicyError::MissingConfigField { file: file.into(), field: "0".into() })?;
-            zero.as_mapping().ok_or_else(|| config_err(file, "source 0 is not a mapping"))?
+                .ok_or_else(|| PolicyError::MissingConfigField {
+                    file: file.into(),
+                    field: "0".into(),
+                })?;
+            zero.as_mapping()
+                .ok_or_else(|| config_err(file, "source 0 is not a mapping"))?
         } else {
             map
         };
-        let size = entry.get("resize_images_size").filter(|v| !v.is_null()).ok_or_else(|| {
-            PolicyError::MissingConfigField { file: file.into(), field: "resize_images_size".into() }
-        })?;
+        let size = entry
+            .get("resize_images_size")
+            .filter(|v| !v.is_null())
+            .ok_or_else(|| PolicyError::MissingConfigField {
+                file: file.into(),
+                field: "resize_images_size".into(),
+            })?;
         let size: Vec<u32> = serde_yaml::from_value(size.clone())
             .map_err(|e| config_err(file, format!("resize_images_size: {e}")))?;
         let resize_images_size = match size.as_slice() {
-            [w, h] if *w > 0 && *h > 0 => (*w, *h),
+            [w, h] if (1..=MAX_IMAGE_SIDE).contains(w) && (1..=MAX_IMAGE_SIDE).contains(h) => {
+                (*w, *h)
+            }
             _ => {
                 return Err(PolicyError::InvalidConfigValue {
                     file: file.into(),
                     field: "resize_images_size".into(),
                     value: format!("{size:?}"),
-                    reason: "expected [width, height], both positive".into(),
+                    reason: format!("expected [width, height], each 1..={MAX_IMAGE_SIDE}"),
                 })
             }
         };
         let image_resizing_method = match entry.get("image_resizing_method") {
             None | Some(serde_yaml::Value::Null) => ResizeMethod::CenterCrop,
-            Some(serde_yaml::Value::String(s)) => ResizeMethod::from_name(s).ok_or_else(|| {
-                PolicyError::InvalidConfigValue {
+            Some(serde_yaml::Value::String(s)) => {
+                ResizeMethod::from_name(s).ok_or_else(|| PolicyError::InvalidConfigValue {
                     file: file.into(),
                     field: "image_resizing_method".into(),
                     value: format!("{s:?}"),
                     reason: "expected CENTER_CROP, RESIZE_NO_CROP or RESIZE_FIT".into(),
-                }
-            })?,
+                })?
+            }
             Some(other) => {
                 return Err(PolicyError::InvalidConfigValue {
                     file: file.into(),
@@ -392,7 +454,9 @@ impl PreprocessingConfig {
         let steps = |key: &str| -> Result<Option<usize>> {
             match entry.get(key) {
                 None | Some(serde_yaml::Value::Null) => Ok(None),
-                Some(v) => serde_yaml::from_value(v.clone()).map(Some).map_err(|e| config_err(file, format!("{key}: {e}"))),
+                Some(v) => serde_yaml::from_value(v.clone())
+                    .map(Some)
+                    .map_err(|e| config_err(file, format!("{key}: {e}"))),
             }
         };
         Ok(Self {
@@ -494,7 +558,8 @@ impl Stats {
     /// Parses stats.json text. A list of stats (several datasets to merge) is refused: the
     /// checkpoint's stats.json is already merged.
     pub fn from_json_str(text: &str, file: &str) -> Result<Self> {
-        let fields: BTreeMap<String, FieldStats> = serde_json::from_str(text).map_err(|e| config_err(file, e))?;
+        let fields: BTreeMap<String, FieldStats> =
+            serde_json::from_str(text).map_err(|e| config_err(file, e))?;
         Ok(Self { fields })
     }
 
@@ -527,9 +592,16 @@ impl CheckpointConfigs {
     /// Loads the four files from a checkpoint folder.
     pub fn load(dir: &Path) -> Result<Self> {
         let processor = dir.join("config_processor.yaml");
-        let data_path = if processor.exists() { processor } else { dir.join("config.yaml") };
+        let data_path = if processor.exists() {
+            processor
+        } else {
+            dir.join("config.yaml")
+        };
         if !data_path.exists() {
-            return Err(missing(dir, "config_processor.yaml (or config.yaml with a data: section)"));
+            return Err(missing(
+                dir,
+                "config_processor.yaml (or config.yaml with a data: section)",
+            ));
         }
         let need = |name: &str| -> Result<PathBuf> {
             let p = dir.join(name);
@@ -549,7 +621,10 @@ impl CheckpointConfigs {
 }
 
 fn missing(dir: &Path, file: &str) -> PolicyError {
-    PolicyError::MissingConfigField { file: dir.display().to_string(), field: file.to_string() }
+    PolicyError::MissingConfigField {
+        file: dir.display().to_string(),
+        field: file.to_string(),
+    }
 }
 
 #[cfg(test)]
@@ -558,7 +633,10 @@ mod tests {
 
     #[test]
     fn image_names_split_at_the_last_t() {
-        assert_eq!(parse_image_name("scene_right_0_t-1"), Some(("scene_right_0", -1)));
+        assert_eq!(
+            parse_image_name("scene_right_0_t-1"),
+            Some(("scene_right_0", -1))
+        );
         assert_eq!(parse_image_name("wrist_t_cam_t0"), Some(("wrist_t_cam", 0)));
         assert_eq!(parse_image_name("nocam"), None);
         assert_eq!(parse_image_name("cam_tx"), None);
@@ -577,22 +655,36 @@ mod tests {
         let text = "action_fields: [a]\nproprioception_fields: [b]\n";
         let err = RoboticsDataParams::from_yaml_str(text, "config_processor.yaml").unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("config_processor.yaml") && msg.contains("camera_names"), "{msg}");
+        assert!(
+            msg.contains("config_processor.yaml") && msg.contains("camera_names"),
+            "{msg}"
+        );
     }
 
     #[test]
     fn unknown_method_is_named() {
         let text = "enabled: true\nmethod: median\nscope: global\nepsilon: 0.01\ncentered_norm: true\nfield_configs: {}\ninclude_fields: []\n";
-        let msg = NormalizationParams::from_yaml_str(text, "config_normalizer.yaml").unwrap_err().to_string();
+        let msg = NormalizationParams::from_yaml_str(text, "config_normalizer.yaml")
+            .unwrap_err()
+            .to_string();
         assert!(msg.contains("median") && msg.contains("method"), "{msg}");
     }
 
     #[test]
     fn preprocessing_config_without_size_is_refused() {
-        let err = PreprocessingConfig::from_yaml_str("0: {image_resizing_method: CENTER_CROP}\n", "pp.yaml").unwrap_err();
-        assert!(matches!(err, PolicyError::MissingConfigField { ref field, .. } if field == "resize_images_size"));
-        let err = PreprocessingConfig::from_yaml_str("resize_images_size: [4, 4]\nimage_resizing_method: STRETCH\n", "pp.yaml")
-            .unwrap_err();
+        let err = PreprocessingConfig::from_yaml_str(
+            "0: {image_resizing_method: CENTER_CROP}\n",
+            "pp.yaml",
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, PolicyError::MissingConfigField { ref field, .. } if field == "resize_images_size")
+        );
+        let err = PreprocessingConfig::from_yaml_str(
+            "resize_images_size: [4, 4]\nimage_resizing_method: STRETCH\n",
+            "pp.yaml",
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("STRETCH"));
     }
 }

@@ -62,8 +62,8 @@ pub enum PolicyError {
         reason: String,
     },
 
-    /// A field that must be normalized has no entry in stats.json.
-    #[error("stats.json has no entry for field `{field}`, which config_normalizer.yaml includes")]
+    /// A field that must be normalized, or whose width is needed, has no entry in stats.json.
+    #[error("stats.json has no entry for field `{field}`")]
     MissingStatsField {
         /// The field name.
         field: String,
@@ -272,7 +272,8 @@ pub enum StepError<E> {
     /// Observation handling, pre- or post-processing failed.
     #[error(transparent)]
     Policy(#[from] PolicyError),
-    /// The model call itself failed; the session state is left as before the call.
+    /// The model call itself failed. The observation has been absorbed, but the action buffer
+    /// and the open-loop counter are unchanged, so the next step replans again.
     #[error("model call failed: {0}")]
     Model(E),
 }

@@ -60,7 +60,12 @@ impl GripperDebouncer {
     /// A debouncer over `fields` with the given thresholds in [0, 1] space.
     pub fn new(fields: Vec<GripperField>, open_threshold: f64, close_threshold: f64) -> Self {
         let state = vec![None; fields.len()];
-        Self { open_threshold, close_threshold, fields, state }
+        Self {
+            open_threshold,
+            close_threshold,
+            fields,
+            state,
+        }
     }
 
     /// The fields under hysteresis.
@@ -83,14 +88,19 @@ impl GripperDebouncer {
     /// hysteresis or with a degenerate range.
     pub fn debounce(&mut self, field: &str, raw: f64) -> Option<GripperDecision> {
         let i = self.fields.iter().position(|f| f.field == field)?;
-        let GripperField { snap_closed, snap_open, .. } = self.fields[i];
+        let GripperField {
+            snap_closed,
+            snap_open,
+            ..
+        } = self.fields[i];
         let range = snap_open - snap_closed;
         if range.abs() < 1e-8 {
             return None;
         }
         let u = (raw - snap_closed) / range;
         let before = self.state[i];
-        let mut open = before.unwrap_or_else(|| u > (self.close_threshold + self.open_threshold) / 2.0);
+        let mut open =
+            before.unwrap_or_else(|| u > (self.close_threshold + self.open_threshold) / 2.0);
         if open && u < self.close_threshold {
             open = false;
         } else if !open && u > self.open_threshold {
@@ -113,7 +123,11 @@ mod tests {
     use super::*;
 
     fn debouncer() -> GripperDebouncer {
-        let f = GripperField { field: "g".into(), snap_closed: 0.0, snap_open: 0.08 };
+        let f = GripperField {
+            field: "g".into(),
+            snap_closed: 0.0,
+            snap_open: 0.08,
+        };
         GripperDebouncer::new(vec![f], DEFAULT_OPEN_THRESHOLD, DEFAULT_CLOSE_THRESHOLD)
     }
 
@@ -134,7 +148,11 @@ mod tests {
     #[test]
     fn degenerate_ranges_and_unknown_fields_pass_through() {
         let mut d = GripperDebouncer::new(
-            vec![GripperField { field: "g".into(), snap_closed: 0.5, snap_open: 0.5 }],
+            vec![GripperField {
+                field: "g".into(),
+                snap_closed: 0.5,
+                snap_open: 0.5,
+            }],
             0.6,
             0.4,
         );

@@ -38,10 +38,20 @@ impl std::fmt::Debug for RgbImage {
 
 impl RgbImage {
     /// Wraps an HWC RGB8 buffer; `what` names the image in errors.
-    pub fn from_raw(what: &str, width: u32, height: u32, channels: u32, data: Vec<u8>) -> Result<Self> {
+    pub fn from_raw(
+        what: &str,
+        width: u32,
+        height: u32,
+        channels: u32,
+        data: Vec<u8>,
+    ) -> Result<Self> {
         check_dims(what, width as u64, height as u64)?;
         if channels != 3 {
-            return Err(PolicyError::ImageChannels { what: what.into(), channels, expected: "3 (RGB8)".into() });
+            return Err(PolicyError::ImageChannels {
+                what: what.into(),
+                channels,
+                expected: "3 (RGB8)".into(),
+            });
         }
         let expected = width as u64 * height as u64 * 3;
         if data.len() as u64 != expected {
@@ -54,18 +64,30 @@ impl RgbImage {
                 actual: data.len() as u64,
             });
         }
-        Ok(Self { width, height, data })
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
     }
 
     /// A black image.
     pub(crate) fn zeros(width: u32, height: u32) -> Self {
-        Self { width, height, data: vec![0; width as usize * height as usize * 3] }
+        Self {
+            width,
+            height,
+            data: vec![0; width as usize * height as usize * 3],
+        }
     }
 
     /// Builds an image from a trusted buffer whose length the caller computed.
     pub(crate) fn from_parts(width: u32, height: u32, data: Vec<u8>) -> Self {
         debug_assert_eq!(data.len(), width as usize * height as usize * 3);
-        Self { width, height, data }
+        Self {
+            width,
+            height,
+            data,
+        }
     }
 
     /// Width in pixels.
@@ -97,7 +119,12 @@ impl RgbImage {
 fn check_dims(what: &str, width: u64, height: u64) -> Result<()> {
     let limit = MAX_IMAGE_SIDE as u64;
     if width == 0 || height == 0 || width > limit || height > limit {
-        return Err(PolicyError::ImageDimensions { what: what.into(), width, height, limit });
+        return Err(PolicyError::ImageDimensions {
+            what: what.into(),
+            width,
+            height,
+            limit,
+        });
     }
     Ok(())
 }
@@ -121,13 +148,20 @@ pub enum ImageEncoding {
 /// Decodes observation bytes into an [`RgbImage`]; `what` names the camera in errors.
 pub fn decode_image(what: &str, encoding: &ImageEncoding, bytes: &[u8]) -> Result<RgbImage> {
     match *encoding {
-        ImageEncoding::Raw { width, height, channels } => RgbImage::from_raw(what, width, height, channels, bytes.to_vec()),
+        ImageEncoding::Raw {
+            width,
+            height,
+            channels,
+        } => RgbImage::from_raw(what, width, height, channels, bytes.to_vec()),
         ImageEncoding::Encoded => decode_encoded(what, bytes),
     }
 }
 
 fn decode_encoded(what: &str, bytes: &[u8]) -> Result<RgbImage> {
-    let decode_err = |e: &dyn std::fmt::Display| PolicyError::ImageDecode { what: what.into(), message: e.to_string() };
+    let decode_err = |e: &dyn std::fmt::Display| PolicyError::ImageDecode {
+        what: what.into(),
+        message: e.to_string(),
+    };
     let format = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| decode_err(&e))?
@@ -135,9 +169,17 @@ fn decode_encoded(what: &str, bytes: &[u8]) -> Result<RgbImage> {
     let format = match format {
         Some(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
         Some(other) => {
-            return Err(PolicyError::ImageFormat { what: what.into(), reason: format!("{other:?}, expected JPEG or PNG") })
+            return Err(PolicyError::ImageFormat {
+                what: what.into(),
+                reason: format!("{other:?}, expected JPEG or PNG"),
+            })
         }
-        None => return Err(PolicyError::ImageFormat { what: what.into(), reason: "not a JPEG or PNG file".into() }),
+        None => {
+            return Err(PolicyError::ImageFormat {
+                what: what.into(),
+                reason: "not a JPEG or PNG file".into(),
+            })
+        }
     };
     // Header first, so an oversized image is refused before any pixel buffer exists.
     let (w, h) = image::ImageReader::with_format(Cursor::new(bytes), format)
@@ -157,7 +199,10 @@ fn decode_encoded(what: &str, bytes: &[u8]) -> Result<RgbImage> {
         other => {
             return Err(PolicyError::ImageFormat {
                 what: what.into(),
-                reason: format!("color type {:?}, expected 8-bit gray, gray+alpha, RGB or RGBA", other.color()),
+                reason: format!(
+                    "color type {:?}, expected 8-bit gray, gray+alpha, RGB or RGBA",
+                    other.color()
+                ),
             })
         }
     };
@@ -224,22 +269,40 @@ pub fn crop_box(img: &RgbImage, left: i64, top: i64, right: i64, bottom: i64) ->
 
 /// The geometry `resize_and_crop_image` uses in center-crop mode: the int-truncated cover size
 /// and the crop box (floor division, so a one-pixel shortfall starts the box at −1).
-pub fn center_crop_cover_geometry(width: u32, height: u32, target_w: u32, target_h: u32) -> ((u32, u32), [i64; 4]) {
+pub fn center_crop_cover_geometry(
+    width: u32,
+    height: u32,
+    target_w: u32,
+    target_h: u32,
+) -> ((u32, u32), [i64; 4]) {
     let scale = (target_w as f64 / width as f64).max(target_h as f64 / height as f64);
     let new_w = (width as f64 * scale) as u32;
     let new_h = (height as f64 * scale) as u32;
     let left = (new_w as i64 - target_w as i64).div_euclid(2);
     let top = (new_h as i64 - target_h as i64).div_euclid(2);
-    ((new_w, new_h), [left, top, left + target_w as i64, top + target_h as i64])
+    (
+        (new_w, new_h),
+        [left, top, left + target_w as i64, top + target_h as i64],
+    )
 }
 
 /// `resize_and_crop_image(image, target_size=(W, H), resize_method)`.
-pub fn resize_and_crop_image(img: &RgbImage, target_w: u32, target_h: u32, method: ResizeMethod) -> Result<RgbImage> {
+pub fn resize_and_crop_image(
+    img: &RgbImage,
+    target_w: u32,
+    target_h: u32,
+    method: ResizeMethod,
+) -> Result<RgbImage> {
     match method {
         ResizeMethod::CenterCrop => {
-            let ((new_w, new_h), [l, t, r, b]) = center_crop_cover_geometry(img.width, img.height, target_w, target_h);
+            let ((new_w, new_h), [l, t, r, b]) =
+                center_crop_cover_geometry(img.width, img.height, target_w, target_h);
             // A cover side can truncate to 0 only for absurd aspect ratios; refuse it.
-            check_dims("resize_and_crop_image cover size", new_w as u64, new_h as u64)?;
+            check_dims(
+                "resize_and_crop_image cover size",
+                new_w as u64,
+                new_h as u64,
+            )?;
             let resized = pil_lanczos_resize(img, new_w, new_h);
             Ok(crop_box(&resized, l, t, r, b))
         }
@@ -281,9 +344,18 @@ mod tests {
 
     #[test]
     fn raw_buffers_are_checked() {
-        assert!(matches!(RgbImage::from_raw("c", 4, 4, 3, vec![0; 47]), Err(PolicyError::ImageSize { .. })));
-        assert!(matches!(RgbImage::from_raw("c", 4, 4, 4, vec![0; 64]), Err(PolicyError::ImageChannels { .. })));
-        assert!(matches!(RgbImage::from_raw("c", 0, 4, 3, vec![]), Err(PolicyError::ImageDimensions { .. })));
+        assert!(matches!(
+            RgbImage::from_raw("c", 4, 4, 3, vec![0; 47]),
+            Err(PolicyError::ImageSize { .. })
+        ));
+        assert!(matches!(
+            RgbImage::from_raw("c", 4, 4, 4, vec![0; 64]),
+            Err(PolicyError::ImageChannels { .. })
+        ));
+        assert!(matches!(
+            RgbImage::from_raw("c", 0, 4, 3, vec![]),
+            Err(PolicyError::ImageDimensions { .. })
+        ));
     }
 
     #[test]
@@ -296,8 +368,14 @@ mod tests {
 
     #[test]
     fn methods_parse_by_name_in_any_case() {
-        assert_eq!(ResizeMethod::from_name("CENTER_CROP"), Some(ResizeMethod::CenterCrop));
-        assert_eq!(ResizeMethod::from_name("resize_fit"), Some(ResizeMethod::ResizeFit));
+        assert_eq!(
+            ResizeMethod::from_name("CENTER_CROP"),
+            Some(ResizeMethod::CenterCrop)
+        );
+        assert_eq!(
+            ResizeMethod::from_name("resize_fit"),
+            Some(ResizeMethod::ResizeFit)
+        );
         assert_eq!(ResizeMethod::from_name("bogus"), None);
         let err = resize_and_crop_image(&ramp(8, 8), 4, 4, ResizeMethod::ResizeNoCrop).unwrap_err();
         assert!(matches!(err, PolicyError::UnsupportedImageOption { .. }));

@@ -37,7 +37,9 @@ pub mod resample;
 pub mod spec;
 
 pub use adapter::{ImageSlot, ModelInputs, PolicySession, ReplanRecord, StepOutput};
-pub use config::{CheckpointConfigs, NormalizationParams, PreprocessingConfig, RoboticsDataParams, Stats};
+pub use config::{
+    CheckpointConfigs, NormalizationParams, PreprocessingConfig, RoboticsDataParams, Stats,
+};
 pub use error::{PolicyError, Result, StepError};
 pub use images::{decode_image, ImageEncoding, ResizeMethod, RgbImage};
 pub use normalizer::{RoboticsNormalizer, WindowShape};

@@ -28,7 +28,9 @@
 
 use std::collections::BTreeMap;
 
-use crate::config::{FieldNormalizationParams, NormalizationMethod, NormalizationParams, NormalizationScope, Stats};
+use crate::config::{
+    FieldNormalizationParams, NormalizationMethod, NormalizationParams, NormalizationScope, Stats,
+};
 use crate::error::{PolicyError, Result};
 
 const SKIP_KEYWORDS: [&str; 5] = ["text", "language", "instruction", "mask", "valid"];
@@ -98,7 +100,11 @@ impl RoboticsNormalizer {
             };
             fields.insert(name.clone(), treatment);
         }
-        Ok(Self { params, stats, fields })
+        Ok(Self {
+            params,
+            stats,
+            fields,
+        })
     }
 
     /// The configuration this normalizer was built from.
@@ -123,12 +129,21 @@ impl RoboticsNormalizer {
 
     /// Width of a field, from its stats' `mean` (`get_field_dimension`).
     pub fn field_dimension(&self, field: &str) -> Result<usize> {
-        let entry = self.stats.get(field).ok_or_else(|| PolicyError::MissingStatsField { field: field.into() })?;
-        entry.mean.as_ref().map(Vec::len).ok_or_else(|| PolicyError::MissingStatsKey {
-            field: field.into(),
-            key: "mean".into(),
-            method: "field dimension".into(),
-        })
+        let entry = self
+            .stats
+            .get(field)
+            .ok_or_else(|| PolicyError::MissingStatsField {
+                field: field.into(),
+            })?;
+        entry
+            .mean
+            .as_ref()
+            .map(Vec::len)
+            .ok_or_else(|| PolicyError::MissingStatsKey {
+                field: field.into(),
+                key: "mean".into(),
+                method: "field dimension".into(),
+            })
     }
 
     /// The uncropped center and scale of a normalized field, or `None` when the field passes
@@ -147,17 +162,31 @@ impl RoboticsNormalizer {
         if self.stats.get(field).is_some() || should_skip_name(field) {
             return Ok(None);
         }
-        Err(PolicyError::UnknownField { field: field.into() })
+        Err(PolicyError::UnknownField {
+            field: field.into(),
+        })
     }
 
     /// `normalize_tensor`: `(x − c) / s` over a [B, T, D] window whose timestep `anchor` is "now".
     /// Fields that are not normalized come back unchanged.
-    pub fn normalize(&self, field: &str, values: &[f32], shape: WindowShape, anchor: Option<usize>) -> Result<Vec<f32>> {
+    pub fn normalize(
+        &self,
+        field: &str,
+        values: &[f32],
+        shape: WindowShape,
+        anchor: Option<usize>,
+    ) -> Result<Vec<f32>> {
         self.apply(field, values, shape, anchor, |x, c, s| (x - c) / s)
     }
 
     /// `denormalize_tensor`: `x · s + c`, the inverse of [`Self::normalize`].
-    pub fn denormalize(&self, field: &str, values: &[f32], shape: WindowShape, anchor: Option<usize>) -> Result<Vec<f32>> {
+    pub fn denormalize(
+        &self,
+        field: &str,
+        values: &[f32],
+        shape: WindowShape,
+        anchor: Option<usize>,
+    ) -> Result<Vec<f32>> {
         // Two roundings on purpose: torch computes the product and the sum as separate kernels.
         self.apply(field, values, shape, anchor, |x, c, s| x * s + c)
     }
@@ -190,7 +219,9 @@ impl RoboticsNormalizer {
         }
         let first_row = match norm.config.scope {
             NormalizationScope::Global => None,
-            NormalizationScope::PerTimestep => Some(self.stats_rows(field, norm, shape.timesteps, anchor)?),
+            NormalizationScope::PerTimestep => {
+                Some(self.stats_rows(field, norm, shape.timesteps, anchor)?)
+            }
         };
         let mut out = Vec::with_capacity(values.len());
         let row_len = shape.dim;
@@ -207,7 +238,13 @@ impl RoboticsNormalizer {
     }
 
     /// First stats row aligned with timestep 0 of the window.
-    fn stats_rows(&self, field: &str, norm: &FieldNormalization, timesteps: usize, anchor: Option<usize>) -> Result<usize> {
+    fn stats_rows(
+        &self,
+        field: &str,
+        norm: &FieldNormalization,
+        timesteps: usize,
+        anchor: Option<usize>,
+    ) -> Result<usize> {
         let t_stats = norm.stats_timesteps;
         let stats_anchor = self.params.lowdim_past_timesteps;
         let out_of_range = |start: i64, end: i64| PolicyError::WindowOutOfRange {
@@ -259,7 +296,11 @@ pub fn field_config(params: &NormalizationParams, field: &str) -> FieldNormaliza
     if let Some((_, c)) = params.field_configs.iter().find(|(k, _)| k == field) {
         return c.clone();
     }
-    if let Some((_, c)) = params.field_configs.iter().find(|(k, _)| field.contains(k.as_str())) {
+    if let Some((_, c)) = params
+        .field_configs
+        .iter()
+        .find(|(k, _)| field.contains(k.as_str()))
+    {
         return c.clone();
     }
     FieldNormalizationParams {
@@ -271,9 +312,17 @@ pub fn field_config(params: &NormalizationParams, field: &str) -> FieldNormaliza
 }
 
 /// `_compute_normalization_params` for one field.
-fn compute_params(params: &NormalizationParams, stats: &Stats, field: &str) -> Result<FieldNormalization> {
+fn compute_params(
+    params: &NormalizationParams,
+    stats: &Stats,
+    field: &str,
+) -> Result<FieldNormalization> {
     let config = field_config(params, field);
-    let entry = stats.get(field).ok_or_else(|| PolicyError::MissingStatsField { field: field.into() })?;
+    let entry = stats
+        .get(field)
+        .ok_or_else(|| PolicyError::MissingStatsField {
+            field: field.into(),
+        })?;
     let (center_key, hi_key) = match config.method {
         NormalizationMethod::Std => ("mean", "std"),
         NormalizationMethod::Percentile5To95 => ("percentile_5", "percentile_95"),
@@ -296,11 +345,14 @@ fn compute_params(params: &NormalizationParams, stats: &Stats, field: &str) -> R
         }
         NormalizationScope::PerTimestep => {
             let get = |k: String| {
-                entry.per_timestep(&k).map(|v| (v, k.clone())).ok_or(PolicyError::MissingStatsKey {
-                    field: field.into(),
-                    key: k,
-                    method: method.into(),
-                })
+                entry
+                    .per_timestep(&k)
+                    .map(|v| (v, k.clone()))
+                    .ok_or(PolicyError::MissingStatsKey {
+                        field: field.into(),
+                        key: k,
+                        method: method.into(),
+                    })
             };
             let (lo, lo_key) = get(format!("{center_key}_per_timestep"))?;
             let (hi, hi_key) = get(format!("{hi_key}_per_timestep"))?;
@@ -329,7 +381,11 @@ fn compute_params(params: &NormalizationParams, stats: &Stats, field: &str) -> R
     let mut center = Vec::with_capacity(lo.len());
     let mut scale = Vec::with_capacity(lo.len());
     for (&l, &h) in lo.iter().zip(&hi) {
-        let (mut c, mut s) = if config.method == NormalizationMethod::Std { (l, h) } else { (l, h - l) };
+        let (mut c, mut s) = if config.method == NormalizationMethod::Std {
+            (l, h)
+        } else {
+            (l, h - l)
+        };
         if recenter {
             c += 0.5 * s;
             s *= 0.5;
@@ -341,7 +397,13 @@ fn compute_params(params: &NormalizationParams, stats: &Stats, field: &str) -> R
         center.push(c);
         scale.push(s);
     }
-    Ok(FieldNormalization { config, dim, stats_timesteps: rows, center, scale })
+    Ok(FieldNormalization {
+        config,
+        dim,
+        stats_timesteps: rows,
+        center,
+        scale,
+    })
 }
 
 fn check_len(field: &str, key: &str, got: usize, want: usize) -> Result<()> {
@@ -381,10 +443,18 @@ mod tests {
             min: Some(vec![0.0, 2.0]),
             max: Some(vec![4.0, 2.0]),
             percentile_1_per_timestep: Some(vec![vec![0.0, 1.0], vec![1.0, 1.0], vec![2.0, 1.0]]),
-            percentile_99_per_timestep: Some(vec![vec![2.0, 1.0], vec![3.0, 1.004], vec![6.0, 1.0]]),
+            percentile_99_per_timestep: Some(vec![
+                vec![2.0, 1.0],
+                vec![3.0, 1.004],
+                vec![6.0, 1.0],
+            ]),
             ..Default::default()
         };
-        Stats { fields: [("robot__action__x".to_string(), entry)].into_iter().collect() }
+        Stats {
+            fields: [("robot__action__x".to_string(), entry)]
+                .into_iter()
+                .collect(),
+        }
     }
 
     #[test]
@@ -392,11 +462,17 @@ mod tests {
         let n = RoboticsNormalizer::new(params("std", "global", 0.01, true), stats()).unwrap();
         let f = n.field_normalization("robot__action__x").unwrap().unwrap();
         assert_eq!(f.scale, vec![0.5, 0.01]);
-        let shape = WindowShape { batch: 1, timesteps: 2, dim: 2 };
+        let shape = WindowShape {
+            batch: 1,
+            timesteps: 2,
+            dim: 2,
+        };
         let x = [1.5f32, 2.003, -3.0, 1.99];
         let y = n.normalize("robot__action__x", &x, shape, Some(0)).unwrap();
         assert!((y[1] - 0.3).abs() < 1e-4, "{y:?}");
-        let back = n.denormalize("robot__action__x", &y, shape, Some(0)).unwrap();
+        let back = n
+            .denormalize("robot__action__x", &y, shape, Some(0))
+            .unwrap();
         for (a, b) in x.iter().zip(&back) {
             assert!((a - b).abs() < 1e-6, "{x:?} vs {back:?}");
         }
@@ -404,10 +480,20 @@ mod tests {
 
     #[test]
     fn centered_percentiles_map_the_range_to_unit_interval() {
-        let n = RoboticsNormalizer::new(params("percentile_1_99", "per_timestep", 0.01, true), stats()).unwrap();
-        let shape = WindowShape { batch: 1, timesteps: 1, dim: 2 };
+        let n = RoboticsNormalizer::new(
+            params("percentile_1_99", "per_timestep", 0.01, true),
+            stats(),
+        )
+        .unwrap();
+        let shape = WindowShape {
+            batch: 1,
+            timesteps: 1,
+            dim: 2,
+        };
         // anchor 0 of a 1-step window is stats row 1 (stats anchor 1).
-        let y = n.normalize("robot__action__x", &[1.0, 1.002], shape, Some(0)).unwrap();
+        let y = n
+            .normalize("robot__action__x", &[1.0, 1.002], shape, Some(0))
+            .unwrap();
         assert_eq!(y[0], -1.0);
         // Scale 0.002 is floored to 0.01.
         assert!((y[1] - 0.0).abs() < 1e-5, "{y:?}");
@@ -415,16 +501,56 @@ mod tests {
 
     #[test]
     fn windows_beyond_the_stats_are_refused() {
-        let n = RoboticsNormalizer::new(params("percentile_1_99", "per_timestep", 0.01, true), stats()).unwrap();
-        let shape = WindowShape { batch: 1, timesteps: 4, dim: 2 };
-        let err = n.normalize("robot__action__x", &[0.0; 8], shape, Some(0)).unwrap_err();
-        assert!(matches!(err, PolicyError::WindowOutOfRange { start: 1, end: 5, .. }), "{err}");
-        let err = n.normalize("robot__action__x", &[0.0; 8], shape, Some(2)).unwrap_err();
-        assert!(matches!(err, PolicyError::WindowOutOfRange { start: -1, end: 3, .. }), "{err}");
+        let n = RoboticsNormalizer::new(
+            params("percentile_1_99", "per_timestep", 0.01, true),
+            stats(),
+        )
+        .unwrap();
+        let shape = WindowShape {
+            batch: 1,
+            timesteps: 4,
+            dim: 2,
+        };
+        let err = n
+            .normalize("robot__action__x", &[0.0; 8], shape, Some(0))
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                PolicyError::WindowOutOfRange {
+                    start: 1,
+                    end: 5,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let err = n
+            .normalize("robot__action__x", &[0.0; 8], shape, Some(2))
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                PolicyError::WindowOutOfRange {
+                    start: -1,
+                    end: 3,
+                    ..
+                }
+            ),
+            "{err}"
+        );
         // A 2-step window with anchor 0 fits rows [1, 3).
-        let shape = WindowShape { batch: 1, timesteps: 2, dim: 2 };
-        assert!(n.normalize("robot__action__x", &[0.0; 4], shape, Some(0)).is_ok());
-        let err = n.normalize("robot__action__x", &[0.0; 4], shape, None).unwrap_err();
+        let shape = WindowShape {
+            batch: 1,
+            timesteps: 2,
+            dim: 2,
+        };
+        assert!(n
+            .normalize("robot__action__x", &[0.0; 4], shape, Some(0))
+            .is_ok());
+        let err = n
+            .normalize("robot__action__x", &[0.0; 4], shape, None)
+            .unwrap_err();
         assert!(matches!(err, PolicyError::WindowOutOfRange { .. }), "{err}");
     }
 
@@ -433,17 +559,33 @@ mod tests {
         let mut p = params("std", "global", 0.01, true);
         p.include_fields.push("robot__action__y".into());
         let err = RoboticsNormalizer::new(p, stats()).unwrap_err();
-        assert!(matches!(err, PolicyError::MissingStatsField { ref field } if field == "robot__action__y"));
+        assert!(
+            matches!(err, PolicyError::MissingStatsField { ref field } if field == "robot__action__y")
+        );
 
-        let err = RoboticsNormalizer::new(params("min_max", "per_timestep", 0.01, true), stats()).unwrap_err();
-        assert!(matches!(err, PolicyError::MissingStatsKey { ref key, .. } if key == "min_per_timestep"), "{err}");
+        let err = RoboticsNormalizer::new(params("min_max", "per_timestep", 0.01, true), stats())
+            .unwrap_err();
+        assert!(
+            matches!(err, PolicyError::MissingStatsKey { ref key, .. } if key == "min_per_timestep"),
+            "{err}"
+        );
 
         let n = RoboticsNormalizer::new(params("std", "global", 0.01, true), stats()).unwrap();
-        let shape = WindowShape { batch: 1, timesteps: 1, dim: 2 };
-        let err = n.normalize("robot__action__typo", &[0.0; 2], shape, None).unwrap_err();
+        let shape = WindowShape {
+            batch: 1,
+            timesteps: 1,
+            dim: 2,
+        };
+        let err = n
+            .normalize("robot__action__typo", &[0.0; 2], shape, None)
+            .unwrap_err();
         assert!(matches!(err, PolicyError::UnknownField { .. }));
         // Mask fields are skipped even when included, without stats.
-        assert_eq!(n.normalize("robot__action__mask", &[3.0, 4.0], shape, None).unwrap(), vec![3.0, 4.0]);
+        assert_eq!(
+            n.normalize("robot__action__mask", &[3.0, 4.0], shape, None)
+                .unwrap(),
+            vec![3.0, 4.0]
+        );
     }
 
     #[test]
@@ -456,12 +598,24 @@ mod tests {
             epsilon: 0.001,
         };
         p.field_configs = vec![
-            ("robot__action__x_relative_other".into(), fc(NormalizationMethod::MinMax)),
-            ("robot__action__x".into(), fc(NormalizationMethod::Percentile5To95)),
+            (
+                "robot__action__x_relative_other".into(),
+                fc(NormalizationMethod::MinMax),
+            ),
+            (
+                "robot__action__x".into(),
+                fc(NormalizationMethod::Percentile5To95),
+            ),
             ("action".into(), fc(NormalizationMethod::Std)),
         ];
-        assert_eq!(field_config(&p, "robot__action__x_relative").method, NormalizationMethod::Percentile5To95);
-        assert_eq!(field_config(&p, "robot__action__y").method, NormalizationMethod::Std);
+        assert_eq!(
+            field_config(&p, "robot__action__x_relative").method,
+            NormalizationMethod::Percentile5To95
+        );
+        assert_eq!(
+            field_config(&p, "robot__action__y").method,
+            NormalizationMethod::Std
+        );
         assert_eq!(field_config(&p, "robot__action__y").epsilon, 0.001);
         assert_eq!(field_config(&p, "robot__actual__y").epsilon, 0.01);
     }

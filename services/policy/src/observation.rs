@@ -110,19 +110,30 @@ pub fn any_to_actual(field: &str) -> String {
 impl FieldMapping {
     /// Resolves a field name.
     pub fn parse(field: &str) -> Result<Self> {
-        let bad = |reason: &str| PolicyError::UnmappableField { field: field.into(), reason: reason.into() };
+        let bad = |reason: &str| PolicyError::UnmappableField {
+            field: field.into(),
+            reason: reason.into(),
+        };
         let absolute = field.replace("_relative", "");
         let parts: Vec<&str> = absolute.split("__").collect();
         if parts.len() < 4 || parts[0] != "robot" {
-            return Err(bad("expected robot__<type>__<poses|grippers>__<name>[__<xyz|rot_6d>]"));
+            return Err(bad(
+                "expected robot__<type>__<poses|grippers>__<name>[__<xyz|rot_6d>]",
+            ));
         }
         if !matches!(parts[1], "actual" | "action" | "desired") {
             return Err(bad("type must be actual, action or desired"));
         }
         let component = match (parts[2], &parts[3..]) {
-            ("poses", [robot, "xyz"]) => FieldComponent::Xyz { robot: robot.to_string() },
-            ("poses", [robot, "rot_6d"]) => FieldComponent::Rot6d { robot: robot.to_string() },
-            ("grippers", [gripper]) => FieldComponent::Gripper { gripper: gripper.to_string() },
+            ("poses", [robot, "xyz"]) => FieldComponent::Xyz {
+                robot: robot.to_string(),
+            },
+            ("poses", [robot, "rot_6d"]) => FieldComponent::Rot6d {
+                robot: robot.to_string(),
+            },
+            ("grippers", [gripper]) => FieldComponent::Gripper {
+                gripper: gripper.to_string(),
+            },
             ("joint_position", _) => return Err(bad("joint-position fields are not supported")),
             _ => return Err(bad("unknown component layout")),
         };
@@ -138,13 +149,30 @@ impl FieldMapping {
     /// Reads this field's value from the actual state of `obs`.
     pub fn read(&self, obs: &Observation) -> Result<Vec<f64>> {
         let state = &obs.actual;
-        let missing = |kind, name: &str| PolicyError::MissingObservation { kind, name: name.into(), field: self.field.clone() };
+        let missing = |kind, name: &str| PolicyError::MissingObservation {
+            kind,
+            name: name.into(),
+            field: self.field.clone(),
+        };
         Ok(match &self.component {
-            FieldComponent::Xyz { robot } => state.poses.get(robot).ok_or_else(|| missing("pose", robot))?.translation.to_vec(),
-            FieldComponent::Rot6d { robot } => {
-                matrix_to_rot6d(&state.poses.get(robot).ok_or_else(|| missing("pose", robot))?.rotation).to_vec()
-            }
-            FieldComponent::Gripper { gripper } => vec![*state.grippers.get(gripper).ok_or_else(|| missing("gripper", gripper))?],
+            FieldComponent::Xyz { robot } => state
+                .poses
+                .get(robot)
+                .ok_or_else(|| missing("pose", robot))?
+                .translation
+                .to_vec(),
+            FieldComponent::Rot6d { robot } => matrix_to_rot6d(
+                &state
+                    .poses
+                    .get(robot)
+                    .ok_or_else(|| missing("pose", robot))?
+                    .rotation,
+            )
+            .to_vec(),
+            FieldComponent::Gripper { gripper } => vec![*state
+                .grippers
+                .get(gripper)
+                .ok_or_else(|| missing("gripper", gripper))?],
         })
     }
 }
@@ -159,7 +187,12 @@ mod tests {
         assert_eq!(f.absolute, "robot__action__poses__left::panda__rot_6d");
         assert_eq!(f.actual, "robot__actual__poses__left::panda__rot_6d");
         assert!(f.relative);
-        assert_eq!(f.component, FieldComponent::Rot6d { robot: "left::panda".into() });
+        assert_eq!(
+            f.component,
+            FieldComponent::Rot6d {
+                robot: "left::panda".into()
+            }
+        );
         let g = FieldMapping::parse("robot__action__grippers__right::panda_hand").unwrap();
         assert_eq!(g.component.dim(), 1);
         assert!(!g.relative);
@@ -167,8 +200,18 @@ mod tests {
 
     #[test]
     fn unsupported_names_are_typed_errors() {
-        for f in ["robot__actual__joint_position__left::panda", "pose__x", "robot__actual__poses__left::panda__quat"] {
-            assert!(matches!(FieldMapping::parse(f), Err(PolicyError::UnmappableField { .. })), "{f}");
+        for f in [
+            "robot__actual__joint_position__left::panda",
+            "pose__x",
+            "robot__actual__poses__left::panda__quat",
+        ] {
+            assert!(
+                matches!(
+                    FieldMapping::parse(f),
+                    Err(PolicyError::UnmappableField { .. })
+                ),
+                "{f}"
+            );
         }
     }
 

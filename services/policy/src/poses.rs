@@ -43,7 +43,11 @@ pub fn rot6d_to_matrix(v: &[f64; 6]) -> Mat3 {
     let a2 = [v[3], v[4], v[5]];
     let b1 = normalize3(a1);
     let dot = b1[0] * a2[0] + b1[1] * a2[1] + b1[2] * a2[2];
-    let b2 = normalize3([a2[0] - dot * b1[0], a2[1] - dot * b1[1], a2[2] - dot * b1[2]]);
+    let b2 = normalize3([
+        a2[0] - dot * b1[0],
+        a2[1] - dot * b1[1],
+        a2[2] - dot * b1[2],
+    ]);
     let b3 = [
         b1[1] * b2[2] - b1[2] * b2[1],
         b1[2] * b2[0] - b1[0] * b2[2],
@@ -84,6 +88,8 @@ pub fn matmul4(a: &Mat4, b: &Mat4) -> Mat4 {
 
 /// General inverse by LU with partial pivoting (the LAPACK `gesv` route `np.linalg.inv` takes):
 /// the pivot is the first largest magnitude in the column; a zero pivot is an error.
+// Index loops mirror the textbook elimination; iterator forms would obscure the pivoting.
+#[allow(clippy::needless_range_loop)]
 pub fn inverse_lu(m: &Mat4) -> Result<Mat4> {
     let mut lu = *m;
     let mut perm = [0usize, 1, 2, 3];
@@ -135,6 +141,7 @@ pub fn inverse_lu(m: &Mat4) -> Result<Mat4> {
 }
 
 /// `invert_homogeneous_transform`: [Rᵀ | −Rᵀ t]. Exact only for orthonormal R.
+#[allow(clippy::needless_range_loop)]
 pub fn rigid_inverse(t: &Mat4) -> Mat4 {
     let mut out = [[0.0; 4]; 4];
     for i in 0..3 {
@@ -178,7 +185,10 @@ pub fn pose_to_absolute(
     reference_rot6d: &[f64; 6],
 ) -> ([f64; 3], [f64; 6]) {
     let reference = to_pose_matrix(reference_xyz, reference_rot6d);
-    pose_to_9d(&apply_relative_pose(&to_pose_matrix(relative_xyz, relative_rot6d), &reference))
+    pose_to_9d(&apply_relative_pose(
+        &to_pose_matrix(relative_xyz, relative_rot6d),
+        &reference,
+    ))
 }
 
 #[cfg(test)]
@@ -213,6 +223,9 @@ mod tests {
         }
         let mut s = t;
         s[3] = [0.0; 4];
-        assert!(matches!(inverse_lu(&s), Err(PolicyError::SingularMatrix { .. })));
+        assert!(matches!(
+            inverse_lu(&s),
+            Err(PolicyError::SingularMatrix { .. })
+        ));
     }
 }

@@ -112,13 +112,24 @@ fn invalid(field: &str, value: &serde_json::Value, reason: &str) -> PolicyError 
 }
 
 fn parse_size(v: &serde_json::Value) -> Result<SizeSpec> {
-    let get = |k: &str| v.get(k).and_then(serde_json::Value::as_u64).filter(|&n| n > 0 && n <= MAX_IMAGE_SIZE as u64);
+    let get = |k: &str| {
+        v.get(k)
+            .and_then(serde_json::Value::as_u64)
+            .filter(|&n| n > 0 && n <= MAX_IMAGE_SIZE as u64)
+    };
     if let Some(n) = get("longest_edge") {
         return Ok(SizeSpec::LongestEdge(n as u32));
     }
     match (get("height"), get("width")) {
-        (Some(h), Some(w)) => Ok(SizeSpec::Exact { height: h as u32, width: w as u32 }),
-        _ => Err(invalid("size", v, "expected {longest_edge} or {height, width}, each 1..=4096")),
+        (Some(h), Some(w)) => Ok(SizeSpec::Exact {
+            height: h as u32,
+            width: w as u32,
+        }),
+        _ => Err(invalid(
+            "size",
+            v,
+            "expected {longest_edge} or {height, width}, each 1..=4096",
+        )),
     }
 }
 
@@ -134,7 +145,11 @@ fn triple(field: &str, v: &[f64]) -> Result<[f64; 3]> {
     match v {
         [a, b, c] => Ok([*a, *b, *c]),
         [a] => Ok([*a; 3]),
-        _ => Err(invalid(field, &serde_json::json!(v), "expected 1 or 3 values")),
+        _ => Err(invalid(
+            field,
+            &serde_json::json!(v),
+            "expected 1 or 3 values",
+        )),
     }
 }
 
@@ -163,7 +178,10 @@ impl SmolVlmImageConfig {
     pub fn from_dir(dir: &Path) -> Result<Self> {
         let path = dir.join("preprocessor_config.json");
         if !path.exists() {
-            return Err(PolicyError::MissingProcessorFile { dir: dir.to_path_buf(), file: "preprocessor_config.json".into() });
+            return Err(PolicyError::MissingProcessorFile {
+                dir: dir.to_path_buf(),
+                file: "preprocessor_config.json".into(),
+            });
         }
         Self::from_json_str(&read_limited(&path, 1 << 20)?)
     }
@@ -171,13 +189,17 @@ impl SmolVlmImageConfig {
     /// Applies the checkpoint's `processor_kwargs`, which override the processor call. Keys
     /// that would change pixels in ways this crate does not implement are refused.
     pub fn with_kwargs(mut self, kwargs: &BTreeMap<String, serde_json::Value>) -> Result<Self> {
-        let kw_err = |k: &str, v: &serde_json::Value, reason: &str| PolicyError::InvalidConfigValue {
-            file: "processor_kwargs".into(),
-            field: k.into(),
-            value: v.to_string(),
-            reason: reason.into(),
+        let kw_err =
+            |k: &str, v: &serde_json::Value, reason: &str| PolicyError::InvalidConfigValue {
+                file: "processor_kwargs".into(),
+                field: k.into(),
+                value: v.to_string(),
+                reason: reason.into(),
+            };
+        let flag = |k: &str, v: &serde_json::Value| {
+            v.as_bool()
+                .ok_or_else(|| kw_err(k, v, "expected a boolean"))
         };
-        let flag = |k: &str, v: &serde_json::Value| v.as_bool().ok_or_else(|| kw_err(k, v, "expected a boolean"));
         for (k, v) in kwargs {
             match k.as_str() {
                 "do_image_splitting" => self.do_image_splitting = flag(k, v)?,
@@ -186,7 +208,11 @@ impl SmolVlmImageConfig {
                 "do_normalize" => self.do_normalize = flag(k, v)?,
                 "size" => self.size = parse_size(v)?,
                 "max_image_size" => self.max_image_size = parse_edge(v)?,
-                "rescale_factor" => self.rescale_factor = v.as_f64().ok_or_else(|| kw_err(k, v, "expected a number"))?,
+                "rescale_factor" => {
+                    self.rescale_factor = v
+                        .as_f64()
+                        .ok_or_else(|| kw_err(k, v, "expected a number"))?
+                }
                 _ => {
                     return Err(PolicyError::UnsupportedImageOption {
                         option: format!("processor_kwargs.{k}={v}"),
@@ -231,7 +257,11 @@ impl SmolVlmImageProcessor {
             });
         }
         let lut = build_lut(&config, variant);
-        Ok(Self { config, variant, lut })
+        Ok(Self {
+            config,
+            variant,
+            lut,
+        })
     }
 
     /// The settings in use.
@@ -256,31 +286,43 @@ impl SmolVlmImageProcessor {
         }
     }
 
-    /// The uint8 image right before rescale/normalize (`do_rescale=False, do_normalize=False`).
-    pub fn resize_to_encoder(&self, img: &RgbImage) -> Result<RgbImage> {
+    /// The sizes the chain produces for a `width`×`height` input: (after `size`, final), each as
+    /// (width, height). Fails when splitting would make several tiles.
+    pub fn plan(&self, width: u32, height: u32) -> Result<((u32, u32), (u32, u32))> {
         let c = &self.config;
-        let mut cur = img.clone();
-        if c.do_resize {
+        let first = if c.do_resize {
             let (h, w) = match c.size {
-                SizeSpec::LongestEdge(n) => resize_output_size(cur.height(), cur.width(), n),
+                SizeSpec::LongestEdge(n) => resize_output_size(height, width, n),
                 SizeSpec::Exact { height, width } => (height, width),
             };
-            cur = self.resize(&cur, w, h);
-        }
+            (w, h)
+        } else {
+            (width, height)
+        };
         let m = c.max_image_size;
-        if c.do_image_splitting {
-            let (h, w) = vision_encoder_size(cur.height(), cur.width(), m);
+        let last = if c.do_image_splitting {
+            let (h, w) = vision_encoder_size(first.1, first.0, m);
             if h > m || w > m {
                 return Err(PolicyError::UnsupportedImageOption {
                     option: "do_image_splitting=true".into(),
-                    reason: format!("the image becomes {w}x{h}, i.e. several {m}px tiles; only single-tile images are supported (set processor_kwargs do_image_splitting: false)"),
+                    reason: format!(
+                        "a {width}x{height} image becomes {w}x{h}, i.e. several {m}px tiles; only single-tile \
+                         images are supported (set processor_kwargs do_image_splitting: false)"
+                    ),
                 });
             }
-            cur = self.resize(&cur, w, h);
+            (w, h)
         } else {
-            cur = self.resize(&cur, m, m);
-        }
-        Ok(cur)
+            (m, m)
+        };
+        Ok((first, last))
+    }
+
+    /// The uint8 image right before rescale/normalize (`do_rescale=False, do_normalize=False`).
+    pub fn resize_to_encoder(&self, img: &RgbImage) -> Result<RgbImage> {
+        let ((w1, h1), (w2, h2)) = self.plan(img.width(), img.height())?;
+        let first = self.resize(img, w1, h1);
+        Ok(self.resize(&first, w2, h2))
     }
 
     /// Processes the images of one sample into `pixel_values` [N, 3, H, W].
@@ -308,7 +350,10 @@ impl SmolVlmImageProcessor {
             }
         }
         let (h, w) = hw.unwrap_or((0, 0));
-        Ok(PixelValues { shape: [images.len(), 3, h, w], data })
+        Ok(PixelValues {
+            shape: [images.len(), 3, h, w],
+            data,
+        })
     }
 }
 
@@ -319,7 +364,11 @@ fn build_lut(c: &SmolVlmImageConfig, variant: ProcessorVariant) -> [[f32; 256]; 
         for (u, v) in table.iter_mut().enumerate() {
             *v = match variant {
                 ProcessorVariant::Slow => {
-                    let x = if c.do_rescale { (u as f64 * c.rescale_factor) as f32 } else { u as f32 };
+                    let x = if c.do_rescale {
+                        (u as f64 * c.rescale_factor) as f32
+                    } else {
+                        u as f32
+                    };
                     if c.do_normalize {
                         (x - mean) / std
                     } else {
@@ -405,9 +454,14 @@ mod tests {
     fn unknown_kwargs_are_refused() {
         let text = r#"{"size": {"longest_edge": 2048}, "max_image_size": {"longest_edge": 512}, "rescale_factor": 0.00392156862745098, "image_mean": [0.5,0.5,0.5], "image_std": [0.5,0.5,0.5], "resample": 1}"#;
         let cfg = SmolVlmImageConfig::from_json_str(text).unwrap();
-        let kw: BTreeMap<String, serde_json::Value> = [("do_pan_and_scan".to_string(), serde_json::json!(true))].into();
-        assert!(matches!(cfg.clone().with_kwargs(&kw), Err(PolicyError::UnsupportedImageOption { .. })));
-        let kw: BTreeMap<String, serde_json::Value> = [("do_image_splitting".to_string(), serde_json::json!(false))].into();
+        let kw: BTreeMap<String, serde_json::Value> =
+            [("do_pan_and_scan".to_string(), serde_json::json!(true))].into();
+        assert!(matches!(
+            cfg.clone().with_kwargs(&kw),
+            Err(PolicyError::UnsupportedImageOption { .. })
+        ));
+        let kw: BTreeMap<String, serde_json::Value> =
+            [("do_image_splitting".to_string(), serde_json::json!(false))].into();
         assert!(!cfg.with_kwargs(&kw).unwrap().do_image_splitting);
     }
 }

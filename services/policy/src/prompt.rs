@@ -33,7 +33,8 @@ const MAX_PROCESSOR_FILE_BYTES: u64 = 64 << 20;
 /// A compiled chat template plus the special-token strings it may reference.
 #[derive(Debug)]
 pub struct ChatTemplate {
-    env: minijinja::Environment<'static>,
+    // Boxed: the environment is large and templates travel inside enums.
+    env: Box<minijinja::Environment<'static>>,
     special: Vec<(String, String)>,
 }
 
@@ -58,27 +59,62 @@ impl ChatTemplate {
         env.set_trim_blocks(true);
         env.set_lstrip_blocks(true);
         env.set_unknown_method_callback(minijinja_contrib::pycompat::unknown_method_callback);
-        env.add_function("raise_exception", |msg: String| -> std::result::Result<String, minijinja::Error> {
-            Err(minijinja::Error::new(minijinja::ErrorKind::InvalidOperation, msg))
-        });
+        env.add_function(
+            "raise_exception",
+            |msg: String| -> std::result::Result<String, minijinja::Error> {
+                Err(minijinja::Error::new(
+                    minijinja::ErrorKind::InvalidOperation,
+                    msg,
+                ))
+            },
+        );
         env.add_template_owned("chat", source.to_string())
-            .map_err(|e| PolicyError::ChatTemplate { message: e.to_string() })?;
-        Ok(Self { env, special })
+            .map_err(|e| PolicyError::ChatTemplate {
+                message: e.to_string(),
+            })?;
+        Ok(Self {
+            env: Box::new(env),
+            special,
+        })
     }
 
     /// Renders one user message with `num_images` image entries then `instruction`.
     pub fn render(&self, num_images: usize, instruction: &str) -> Result<String> {
-        let mut content: Vec<Content<'_>> = (0..num_images).map(|_| Content { kind: "image", text: None }).collect();
-        content.push(Content { kind: "text", text: Some(instruction) });
-        let messages = vec![Message { role: "user", content }];
+        let mut content: Vec<Content<'_>> = (0..num_images)
+            .map(|_| Content {
+                kind: "image",
+                text: None,
+            })
+            .collect();
+        content.push(Content {
+            kind: "text",
+            text: Some(instruction),
+        });
+        let messages = vec![Message {
+            role: "user",
+            content,
+        }];
         let mut ctx = serde_json::Map::new();
         for (k, v) in &self.special {
             ctx.insert(k.clone(), serde_json::Value::String(v.clone()));
         }
-        ctx.insert("messages".into(), serde_json::to_value(&messages).unwrap_or_default());
-        ctx.insert("add_generation_prompt".into(), serde_json::Value::Bool(false));
-        let tmpl = self.env.get_template("chat").map_err(|e| PolicyError::ChatTemplate { message: e.to_string() })?;
-        tmpl.render(&ctx).map_err(|e| PolicyError::ChatTemplate { message: format!("{e:#}") })
+        ctx.insert(
+            "messages".into(),
+            serde_json::to_value(&messages).unwrap_or_default(),
+        );
+        ctx.insert(
+            "add_generation_prompt".into(),
+            serde_json::Value::Bool(false),
+        );
+        let tmpl = self
+            .env
+            .get_template("chat")
+            .map_err(|e| PolicyError::ChatTemplate {
+                message: e.to_string(),
+            })?;
+        tmpl.render(&ctx).map_err(|e| PolicyError::ChatTemplate {
+            message: format!("{e:#}"),
+        })
     }
 
     /// Finds the template in a processor folder: chat_template.json, then chat_template.jinja,
@@ -89,10 +125,13 @@ impl ChatTemplate {
         let json = dir.join("chat_template.json");
         if json.exists() {
             let v = read_json(&json)?;
-            let src = v.get("chat_template").and_then(|t| t.as_str()).ok_or_else(|| PolicyError::Config {
-                file: json.display().to_string(),
-                message: "no string `chat_template` key".into(),
-            })?;
+            let src = v
+                .get("chat_template")
+                .and_then(|t| t.as_str())
+                .ok_or_else(|| PolicyError::Config {
+                    file: json.display().to_string(),
+                    message: "no string `chat_template` key".into(),
+                })?;
             return Self::new(src, special).map(Some);
         }
         let jinja = dir.join("chat_template.jinja");
@@ -123,7 +162,10 @@ impl ChatTemplate {
 
 fn read_json(path: &Path) -> Result<serde_json::Value> {
     let text = read_limited(path, MAX_PROCESSOR_FILE_BYTES)?;
-    serde_json::from_str(&text).map_err(|e| PolicyError::Config { file: path.display().to_string(), message: e.to_string() })
+    serde_json::from_str(&text).map_err(|e| PolicyError::Config {
+        file: path.display().to_string(),
+        message: e.to_string(),
+    })
 }
 
 /// `bos_token`, `eos_token`, `pad_token`, `unk_token` from tokenizer_config.json, as strings or
@@ -138,7 +180,10 @@ fn special_tokens(dir: &Path) -> Result<Vec<(String, String)>> {
     for key in ["bos_token", "eos_token", "pad_token", "unk_token"] {
         let s = match v.get(key) {
             Some(serde_json::Value::String(s)) => Some(s.clone()),
-            Some(obj) => obj.get("content").and_then(|c| c.as_str()).map(str::to_string),
+            Some(obj) => obj
+                .get("content")
+                .and_then(|c| c.as_str())
+                .map(str::to_string),
             None => None,
         };
         if let Some(s) = s {
@@ -150,10 +195,17 @@ fn special_tokens(dir: &Path) -> Result<Vec<(String, String)>> {
 
 /// The reference's `apply_chat_template`: the template when there is one, else the plain
 /// `"<image> " × n + text` fallback.
-pub fn render_prompt(template: Option<&ChatTemplate>, num_images: usize, instruction: &str) -> Result<String> {
+pub fn render_prompt(
+    template: Option<&ChatTemplate>,
+    num_images: usize,
+    instruction: &str,
+) -> Result<String> {
     match template {
         Some(t) => t.render(num_images, instruction),
-        None => Ok(format!("{}{instruction}", format!("{IMAGE_TOKEN} ").repeat(num_images))),
+        None => Ok(format!(
+            "{}{instruction}",
+            format!("{IMAGE_TOKEN} ").repeat(num_images)
+        )),
     }
 }
 
@@ -168,7 +220,10 @@ pub fn expand_image_tokens(text: &str, num_images: usize, image_seq_len: usize) 
             images: num_images,
         });
     }
-    let block = format!("{FAKE_IMAGE_TOKEN}{GLOBAL_IMAGE_TOKEN}{}{FAKE_IMAGE_TOKEN}", IMAGE_TOKEN.repeat(image_seq_len));
+    let block = format!(
+        "{FAKE_IMAGE_TOKEN}{GLOBAL_IMAGE_TOKEN}{}{FAKE_IMAGE_TOKEN}",
+        IMAGE_TOKEN.repeat(image_seq_len)
+    );
     Ok(text.replace(IMAGE_TOKEN, &block))
 }
 
@@ -199,16 +254,26 @@ impl PromptProcessor {
     /// defaults to the tokenizer's vocabulary size including added tokens, which is the base
     /// vocab size the backbone extends for SmolVLM2 (49280); pass the model config's value when
     /// known.
-    pub fn from_dir(dir: &Path, fallback_image_seq_len: Option<usize>, action_token_id: Option<u32>) -> Result<Self> {
+    pub fn from_dir(
+        dir: &Path,
+        fallback_image_seq_len: Option<usize>,
+        action_token_id: Option<u32>,
+    ) -> Result<Self> {
         let tok_path = dir.join("tokenizer.json");
         if !tok_path.exists() {
-            return Err(PolicyError::MissingProcessorFile { dir: dir.to_path_buf(), file: "tokenizer.json".into() });
+            return Err(PolicyError::MissingProcessorFile {
+                dir: dir.to_path_buf(),
+                file: "tokenizer.json".into(),
+            });
         }
         let tok_text = read_limited(&tok_path, MAX_PROCESSOR_FILE_BYTES)?;
         let tokenizer = tokenizer_from_str(&tok_text)?;
         let pc = dir.join("processor_config.json");
         let from_file = if pc.exists() {
-            read_json(&pc)?.get("image_seq_len").and_then(|v| v.as_u64()).map(|n| n as usize)
+            read_json(&pc)?
+                .get("image_seq_len")
+                .and_then(|v| v.as_u64())
+                .map(|n| n as usize)
         } else {
             None
         };
@@ -216,7 +281,12 @@ impl PromptProcessor {
             dir: dir.to_path_buf(),
             file: "processor_config.json with image_seq_len (or img_num_tokens in the data params)".into(),
         })?;
-        Self::new(ChatTemplate::from_dir(dir)?, tokenizer, image_seq_len, action_token_id)
+        Self::new(
+            ChatTemplate::from_dir(dir)?,
+            tokenizer,
+            image_seq_len,
+            action_token_id,
+        )
     }
 
     /// Assembles a processor from parts.
@@ -226,12 +296,22 @@ impl PromptProcessor {
         image_seq_len: usize,
         action_token_id: Option<u32>,
     ) -> Result<Self> {
-        let id = |t: &str| tokenizer.token_to_id(t).ok_or_else(|| PolicyError::MissingSpecialToken { token: t.into() });
+        let id = |t: &str| {
+            tokenizer
+                .token_to_id(t)
+                .ok_or_else(|| PolicyError::MissingSpecialToken { token: t.into() })
+        };
         let image_token_id = id(IMAGE_TOKEN)?;
         id(FAKE_IMAGE_TOKEN)?;
         id(GLOBAL_IMAGE_TOKEN)?;
         let action_token_id = action_token_id.unwrap_or(tokenizer.get_vocab_size(true) as u32);
-        Ok(Self { template, tokenizer, image_seq_len, image_token_id, action_token_id })
+        Ok(Self {
+            template,
+            tokenizer,
+            image_seq_len,
+            image_token_id,
+            action_token_id,
+        })
     }
 
     /// Image tokens per image.
@@ -261,9 +341,14 @@ impl PromptProcessor {
         let enc = self
             .tokenizer
             .encode(expanded.as_str(), true)
-            .map_err(|e| PolicyError::Tokenizer { message: e.to_string() })?;
+            .map_err(|e| PolicyError::Tokenizer {
+                message: e.to_string(),
+            })?;
         let mut input_ids = enc.get_ids().to_vec();
-        let image_token_count = input_ids.iter().filter(|&&i| i == self.image_token_id).count();
+        let image_token_count = input_ids
+            .iter()
+            .filter(|&&i| i == self.image_token_id)
+            .count();
         if image_token_count != num_images * self.image_seq_len {
             return Err(PolicyError::ImagePlaceholderMismatch {
                 token: format!("{IMAGE_TOKEN} (id {})", self.image_token_id),
@@ -272,13 +357,20 @@ impl PromptProcessor {
             });
         }
         input_ids.push(self.action_token_id);
-        Ok(Prompt { text, input_ids, image_token_count })
+        Ok(Prompt {
+            text,
+            input_ids,
+            image_token_count,
+        })
     }
 }
 
 /// Parses tokenizer.json text.
 pub fn tokenizer_from_str(text: &str) -> Result<tokenizers::Tokenizer> {
-    text.parse::<tokenizers::Tokenizer>().map_err(|e| PolicyError::Tokenizer { message: e.to_string() })
+    text.parse::<tokenizers::Tokenizer>()
+        .map_err(|e| PolicyError::Tokenizer {
+            message: e.to_string(),
+        })
 }
 
 #[cfg(test)]
@@ -293,10 +385,17 @@ mod tests {
     #[test]
     fn expansion_counts_placeholders() {
         let s = expand_image_tokens("a<image>b", 1, 2).unwrap();
-        assert_eq!(s, "a<fake_token_around_image><global-img><image><image><fake_token_around_image>b");
+        assert_eq!(
+            s,
+            "a<fake_token_around_image><global-img><image><image><fake_token_around_image>b"
+        );
         assert!(matches!(
             expand_image_tokens("<image>", 2, 2),
-            Err(PolicyError::ImagePlaceholderMismatch { placeholders: 1, images: 2, .. })
+            Err(PolicyError::ImagePlaceholderMismatch {
+                placeholders: 1,
+                images: 2,
+                ..
+            })
         ));
     }
 }

@@ -15,10 +15,11 @@
 //! 2^21, output `clamp(acc >> 22, 0, 255)`; the horizontal result is stored as uint8.
 //!
 //! torch AA bicubic: f32 throughout; scale = f32(in)/f32(out), support = 2·scale (2 when
-//! upsampling), center = f32(scale·(i + 0.5)), weight cubic_{a=−0.5}(f32((f32(j + xmin) − center
-//! + 0.5)·invscale)) normalized by the sequential f32 sum; accumulation `src[0]·w0` then fused
-//! multiply-adds; the intermediate between the two axes stays f32; output clamp(0, 255), round
-//! half to even. The FMA matters: plain mul+add moves ±1 level on ~6e-5 of the values.
+//! upsampling), center = f32(scale·(i + 0.5)), weight cubic with a = −0.5 at
+//! f32((f32(j + xmin) − center + 0.5)·invscale), normalized by the sequential f32 sum;
+//! accumulation `src[0]·w0` then fused multiply-adds; the intermediate between the two axes
+//! stays f32; output clamp(0, 255) and round half to even. The FMA matters: plain mul+add moves
+//! ±1 level on ~6e-5 of the values.
 
 use crate::images::RgbImage;
 
@@ -75,12 +76,21 @@ fn pil_taps(in_size: usize, out_size: usize) -> Taps<i32> {
         for (x, out) in row.iter_mut().enumerate().take(n) {
             let w = if ww != 0.0 { k[x] / ww } else { k[x] };
             let scaled = w * (1u32 << PRECISION_BITS) as f64;
-            *out = if w < 0.0 { (-0.5 + scaled) as i32 } else { (0.5 + scaled) as i32 };
+            *out = if w < 0.0 {
+                (-0.5 + scaled) as i32
+            } else {
+                (0.5 + scaled) as i32
+            };
         }
         start.push(xmin);
         count.push(n);
     }
-    Taps { ksize, start, count, weights }
+    Taps {
+        ksize,
+        start,
+        count,
+        weights,
+    }
 }
 
 #[inline]
@@ -94,6 +104,9 @@ pub fn pil_lanczos_resize(img: &RgbImage, new_w: u32, new_h: u32) -> RgbImage {
     let (nw, nh) = (new_w as usize, new_h as usize);
     if (w, h) == (nw, nh) {
         return img.clone();
+    }
+    if nw == 0 || nh == 0 {
+        return RgbImage::from_parts(new_w, new_h, Vec::new());
     }
     let src = img.as_bytes();
     // Horizontal pass over every source row (Pillow limits it to the rows the vertical pass
@@ -166,7 +179,11 @@ fn torch_aa_taps(in_size: usize, out_size: usize) -> Taps<f32> {
     let scale = in_size as f32 / out_size as f32;
     let support: f32 = if scale >= 1.0 { 2.0 * scale } else { 2.0 };
     let ksize = support.ceil() as usize * 2 + 1;
-    let invscale: f32 = if scale >= 1.0 { (1.0 / scale as f64) as f32 } else { 1.0 };
+    let invscale: f32 = if scale >= 1.0 {
+        (1.0 / scale as f64) as f32
+    } else {
+        1.0
+    };
     let mut start = Vec::with_capacity(out_size);
     let mut count = Vec::with_capacity(out_size);
     let mut weights = vec![0f32; out_size * ksize];
@@ -191,7 +208,12 @@ fn torch_aa_taps(in_size: usize, out_size: usize) -> Taps<f32> {
         start.push(xmin as usize);
         count.push(n);
     }
-    Taps { ksize, start, count, weights }
+    Taps {
+        ksize,
+        start,
+        count,
+        weights,
+    }
 }
 
 /// One axis of the torch AA kernel over a `[outer, len, inner]` f32 array, resampling `len`.
@@ -209,12 +231,26 @@ fn torch_aa_axis(src: &[f32], outer: usize, len: usize, inner: usize, out_len: u
 /// than the software `fmaf` of the baseline target.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "fma")]
-unsafe fn torch_aa_axis_fma(src: &[f32], outer: usize, len: usize, inner: usize, out_len: usize, taps: &Taps<f32>) -> Vec<f32> {
+unsafe fn torch_aa_axis_fma(
+    src: &[f32],
+    outer: usize,
+    len: usize,
+    inner: usize,
+    out_len: usize,
+    taps: &Taps<f32>,
+) -> Vec<f32> {
     torch_aa_axis_with(src, outer, len, inner, out_len, taps)
 }
 
 #[inline(always)]
-fn torch_aa_axis_with(src: &[f32], outer: usize, len: usize, inner: usize, out_len: usize, taps: &Taps<f32>) -> Vec<f32> {
+fn torch_aa_axis_with(
+    src: &[f32],
+    outer: usize,
+    len: usize,
+    inner: usize,
+    out_len: usize,
+    taps: &Taps<f32>,
+) -> Vec<f32> {
     let mut out = vec![0f32; outer * out_len * inner];
     for o in 0..outer {
         let plane = &src[o * len * inner..(o + 1) * len * inner];
@@ -250,6 +286,9 @@ pub fn torch_aa_bicubic_resize(img: &RgbImage, new_w: u32, new_h: u32) -> RgbIma
     if (w, h) == (nw, nh) {
         return img.clone();
     }
+    if nw == 0 || nh == 0 {
+        return RgbImage::from_parts(new_w, new_h, Vec::new());
+    }
     let mut buf: Vec<f32> = img.as_bytes().iter().map(|&b| b as f32).collect();
     // HWC: width is the middle axis with the 3 channels inside it.
     if nw != w {
@@ -258,7 +297,10 @@ pub fn torch_aa_bicubic_resize(img: &RgbImage, new_w: u32, new_h: u32) -> RgbIma
     if nh != h {
         buf = torch_aa_axis(&buf, 1, h, nw * 3, nh);
     }
-    let data = buf.iter().map(|&v| v.clamp(0.0, 255.0).round_ties_even() as u8).collect();
+    let data = buf
+        .iter()
+        .map(|&v| v.clamp(0.0, 255.0).round_ties_even() as u8)
+        .collect();
     RgbImage::from_parts(new_w, new_h, data)
 }
 
@@ -274,8 +316,14 @@ mod tests {
     fn constant_images_stay_constant() {
         for (w, h, nw, nh) in [(10, 7, 31, 5), (64, 48, 17, 90), (3, 3, 3, 9)] {
             let img = flat(w, h, 173);
-            assert!(pil_lanczos_resize(&img, nw, nh).as_bytes().iter().all(|&v| v == 173));
-            assert!(torch_aa_bicubic_resize(&img, nw, nh).as_bytes().iter().all(|&v| v == 173));
+            assert!(pil_lanczos_resize(&img, nw, nh)
+                .as_bytes()
+                .iter()
+                .all(|&v| v == 173));
+            assert!(torch_aa_bicubic_resize(&img, nw, nh)
+                .as_bytes()
+                .iter()
+                .all(|&v| v == 173));
         }
     }
 

@@ -47,7 +47,7 @@ impl PolicyOptions {
 #[derive(Debug)]
 pub enum TextPipeline {
     /// Render, expand and tokenize: model inputs carry `input_ids`.
-    Tokenize(PromptProcessor),
+    Tokenize(Box<PromptProcessor>),
     /// Render only (the optional template, else the reference fallback); `input_ids` stay empty
     /// for a downstream tokenizer.
     RenderOnly(Option<ChatTemplate>),
@@ -111,17 +111,31 @@ pub struct PolicySpec {
 }
 
 fn invalid(field: &str, value: String, reason: &str) -> PolicyError {
-    PolicyError::InvalidConfigValue { file: "config_processor.yaml".into(), field: field.into(), value, reason: reason.into() }
+    PolicyError::InvalidConfigValue {
+        file: "config_processor.yaml".into(),
+        field: field.into(),
+        value,
+        reason: reason.into(),
+    }
 }
 
 impl PolicySpec {
     /// Loads a checkpoint folder (config files + stats) and a processor folder (tokenizer.json,
     /// chat template, preprocessor_config.json, processor_config.json).
-    pub fn from_dirs(checkpoint_dir: &Path, processor_dir: &Path, options: PolicyOptions) -> Result<Self> {
+    pub fn from_dirs(
+        checkpoint_dir: &Path,
+        processor_dir: &Path,
+        options: PolicyOptions,
+    ) -> Result<Self> {
         let configs = CheckpointConfigs::load(checkpoint_dir)?;
         let image_config = SmolVlmImageConfig::from_dir(processor_dir)?;
         let prompt = PromptProcessor::from_dir(processor_dir, configs.data.img_num_tokens, None)?;
-        Self::new(configs, image_config, TextPipeline::Tokenize(prompt), options)
+        Self::new(
+            configs,
+            image_config,
+            TextPipeline::Tokenize(Box::new(prompt)),
+            options,
+        )
     }
 
     /// Assembles and validates a spec. `image_config` is the processor folder's
@@ -132,7 +146,12 @@ impl PolicySpec {
         text: TextPipeline,
         options: PolicyOptions,
     ) -> Result<Self> {
-        let CheckpointConfigs { data, normalization, stats, preprocessing } = configs;
+        let CheckpointConfigs {
+            data,
+            normalization,
+            stats,
+            preprocessing,
+        } = configs;
         if options.open_loop_steps == 0 {
             return Err(PolicyError::InvalidConfigValue {
                 file: "policy options".into(),
@@ -152,10 +171,18 @@ impl PolicySpec {
                     return Err(PolicyError::BadStatsShape {
                         field: f.clone(),
                         key: "mean".into(),
-                        reason: format!("width {dim}, but the field is a {:?} of width {}", mapping.component, mapping.component.dim()),
+                        reason: format!(
+                            "width {dim}, but the field is a {:?} of width {}",
+                            mapping.component,
+                            mapping.component.dim()
+                        ),
                     });
                 }
-                out.push(LowdimField { mapping, dim, offset });
+                out.push(LowdimField {
+                    mapping,
+                    dim,
+                    offset,
+                });
                 offset += dim;
             }
             Ok((out, offset))
@@ -167,11 +194,23 @@ impl PolicySpec {
             (data.proprioception_dim, proprio_dim, "proprioception_dim"),
         ] {
             if let Some(d) = declared.filter(|&d| d != actual) {
-                return Err(invalid(name, d.to_string(), &format!("the fields' stats add up to {actual}")));
+                return Err(invalid(
+                    name,
+                    d.to_string(),
+                    &format!("the fields' stats add up to {actual}"),
+                ));
             }
         }
-        if let Some(dup) = data.action_fields.iter().find(|f| data.proprioception_fields.contains(f)) {
-            return Err(invalid("proprioception_fields", dup.clone(), "also an action field; the reference's lowdim dict would mix them"));
+        if let Some(dup) = data
+            .action_fields
+            .iter()
+            .find(|f| data.proprioception_fields.contains(f))
+        {
+            return Err(invalid(
+                "proprioception_fields",
+                dup.clone(),
+                "also an action field; the reference's lowdim dict would mix them",
+            ));
         }
         let action_groups = relative_groups(&data, &action_fields, "action_fields")?;
         let proprio_groups = relative_groups(&data, &proprio_fields, "proprioception_fields")?;
@@ -180,36 +219,68 @@ impl PolicySpec {
         let mut cameras: Vec<String> = Vec::new();
         let mut indices = Vec::new();
         for name in &data.image_names {
-            let (cam, t) = parse_image_name(name)
-                .ok_or_else(|| invalid("image_names", name.clone(), "expected `<camera>_t<integer>`"))?;
+            let (cam, t) = parse_image_name(name).ok_or_else(|| {
+                invalid(
+                    "image_names",
+                    name.clone(),
+                    "expected `<camera>_t<integer>`",
+                )
+            })?;
             if !cameras.iter().any(|c| c == cam) {
                 cameras.push(cam.to_string());
             }
             indices.push((name.clone(), cam.to_string(), t));
         }
-        let (min_t, max_t) = indices.iter().fold((i64::MAX, i64::MIN), |(lo, hi), (_, _, t)| (lo.min(*t), hi.max(*t)));
-        let image_buffer_len = if indices.is_empty() { 0 } else { (max_t - min_t + 1) as usize };
+        let (min_t, max_t) = indices
+            .iter()
+            .fold((i64::MAX, i64::MIN), |(lo, hi), (_, _, t)| {
+                (lo.min(*t), hi.max(*t))
+            });
+        let image_buffer_len = if indices.is_empty() {
+            0
+        } else {
+            (max_t - min_t + 1) as usize
+        };
         let mut image_slots = Vec::with_capacity(indices.len());
         for (name, camera, t) in indices {
             let idx = image_buffer_len as i64 - 1 + t;
             if idx < 0 {
-                return Err(invalid("image_names", name, "timestep index falls before the image buffer"));
+                return Err(invalid(
+                    "image_names",
+                    name,
+                    "timestep index falls before the image buffer",
+                ));
             }
-            image_slots.push(ImageSlotSpec { name, camera, buffer_index: idx as usize });
+            image_slots.push(ImageSlotSpec {
+                name,
+                camera,
+                buffer_index: idx as usize,
+            });
         }
 
-        let variant = if data.use_hf_fast_tokenizer { ProcessorVariant::Fast } else { ProcessorVariant::Slow };
-        let image_processor = SmolVlmImageProcessor::new(image_config.with_kwargs(&data.processor_kwargs)?, variant)?;
+        let variant = if data.use_hf_fast_tokenizer {
+            ProcessorVariant::Fast
+        } else {
+            ProcessorVariant::Slow
+        };
+        let image_processor =
+            SmolVlmImageProcessor::new(image_config.with_kwargs(&data.processor_kwargs)?, variant)?;
+        let [crop_h, crop_w] = data.augmentation.image.crop.shape;
+        // Refuse a multi-tile configuration at load time rather than on the first replan.
+        image_processor.plan(crop_w, crop_h)?;
 
         let mut gripper_fields = Vec::new();
         for f in &action_fields {
             if f.mapping.field.contains("gripper") {
                 if let Some((closed, open)) = normalizer.global_min_max(&f.mapping.absolute) {
-                    gripper_fields.push(GripperField { field: f.mapping.absolute.clone(), snap_closed: closed, snap_open: open });
+                    gripper_fields.push(GripperField {
+                        field: f.mapping.absolute.clone(),
+                        snap_closed: closed,
+                        snap_open: open,
+                    });
                 }
             }
         }
-        let [crop_h, crop_w] = data.augmentation.image.crop.shape;
         Ok(Self {
             past: data.lowdim_past_timesteps,
             future: data.lowdim_future_timesteps,
@@ -298,35 +369,56 @@ impl PolicySpec {
 /// Pairs the relative pose fields of `fields` into groups; refuses layouts the reference cannot
 /// convert (a relative pose field outside any pose group, a group with only one relative part,
 /// relative grippers).
-fn relative_groups(data: &RoboticsDataParams, fields: &[LowdimField], list: &str) -> Result<Vec<RelativePoseGroup>> {
+fn relative_groups(
+    data: &RoboticsDataParams,
+    fields: &[LowdimField],
+    list: &str,
+) -> Result<Vec<RelativePoseGroup>> {
     let mut groups = Vec::new();
     for f in fields {
         if !f.mapping.relative {
             continue;
         }
         if matches!(f.mapping.component, FieldComponent::Gripper { .. }) {
-            return Err(invalid(list, f.mapping.field.clone(), "relative non-pose fields are not supported by the reference"));
+            return Err(invalid(
+                list,
+                f.mapping.field.clone(),
+                "relative non-pose fields are not supported by the reference",
+            ));
         }
         let group = data
             .pose_groups
             .iter()
             .find(|g| g.position_key == f.mapping.absolute || g.rotation_key == f.mapping.absolute)
-            .ok_or_else(|| invalid(list, f.mapping.field.clone(), "relative pose field without a pose group"))?;
-        let find = |key: &str| fields.iter().position(|g| g.mapping.relative && g.mapping.absolute == key);
-        let (xyz, rot) = match (find(&group.position_key), find(&group.rotation_key)) {
-            (Some(x), Some(r)) => (x, r),
-            _ => {
-                return Err(invalid(
+            .ok_or_else(|| {
+                invalid(
+                    list,
+                    f.mapping.field.clone(),
+                    "relative pose field without a pose group",
+                )
+            })?;
+        let find = |key: &str| {
+            fields
+                .iter()
+                .position(|g| g.mapping.relative && g.mapping.absolute == key)
+        };
+        let (xyz, rot) =
+            match (find(&group.position_key), find(&group.rotation_key)) {
+                (Some(x), Some(r)) => (x, r),
+                _ => return Err(invalid(
                     list,
                     group.name.clone(),
                     "a pose group needs both its xyz and rot_6d fields relative to be converted",
-                ))
-            }
-        };
+                )),
+            };
         let ok = matches!(fields[xyz].mapping.component, FieldComponent::Xyz { .. })
             && matches!(fields[rot].mapping.component, FieldComponent::Rot6d { .. });
         if !ok {
-            return Err(invalid(list, group.name.clone(), "position_key must be an xyz field and rotation_key a rot_6d field"));
+            return Err(invalid(
+                list,
+                group.name.clone(),
+                "position_key must be an xyz field and rotation_key a rot_6d field",
+            ));
         }
         if !groups.iter().any(|g: &RelativePoseGroup| g.xyz == xyz) {
             groups.push(RelativePoseGroup { xyz, rot });
@@ -349,7 +441,11 @@ fn check_output_poses(fields: &[LowdimField]) -> Result<()> {
             _ => false,
         });
         if !has {
-            return Err(invalid("action_fields", f.mapping.field.clone(), "pose needs both xyz and rot_6d action fields"));
+            return Err(invalid(
+                "action_fields",
+                f.mapping.field.clone(),
+                "pose needs both xyz and rot_6d action fields",
+            ));
         }
     }
     Ok(())

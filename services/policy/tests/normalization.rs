@@ -32,8 +32,19 @@ fn normalizer(fx: &Fixture, file: &str) -> RoboticsNormalizer {
 
 fn assert_bits(what: &str, got: &[f32], want: &[f32]) {
     assert_eq!(got.len(), want.len(), "{what}: length");
-    let bad: Vec<_> = got.iter().zip(want).enumerate().filter(|(_, (a, b))| a.to_bits() != b.to_bits()).collect();
-    assert!(bad.is_empty(), "{what}: {} of {} differ, first {:?}", bad.len(), got.len(), bad.first());
+    let bad: Vec<_> = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .filter(|(_, (a, b))| a.to_bits() != b.to_bits())
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "{what}: {} of {} differ, first {:?}",
+        bad.len(),
+        got.len(),
+        bad.first()
+    );
 }
 
 /// Applies `op` per field over a [B, T, sum(dims)] window, concatenating like the reference.
@@ -50,10 +61,21 @@ fn per_field(
     let mut offset = 0;
     for f in fields {
         let d = n.field_dimension(f).unwrap();
-        let slice: Vec<f32> = values.chunks_exact(w).flat_map(|row| row[offset..offset + d].to_vec()).collect();
-        let ws = WindowShape { batch: b, timesteps: t, dim: d };
-        let r = if denorm { n.denormalize(f, &slice, ws, Some(anchor)) } else { n.normalize(f, &slice, ws, Some(anchor)) }
-            .unwrap();
+        let slice: Vec<f32> = values
+            .chunks_exact(w)
+            .flat_map(|row| row[offset..offset + d].to_vec())
+            .collect();
+        let ws = WindowShape {
+            batch: b,
+            timesteps: t,
+            dim: d,
+        };
+        let r = if denorm {
+            n.denormalize(f, &slice, ws, Some(anchor))
+        } else {
+            n.normalize(f, &slice, ws, Some(anchor))
+        }
+        .unwrap();
         for (row_out, row_in) in out.chunks_exact_mut(w).zip(r.chunks_exact(d)) {
             row_out[offset..offset + d].copy_from_slice(row_in);
         }
@@ -73,10 +95,17 @@ fn centers_and_scales_match_for_every_config() {
     ] {
         let n = normalizer(&fx, file);
         for f in n.params().include_fields.clone() {
-            let norm = n.field_normalization(&f).unwrap().expect("included fields are normalized");
+            let norm = n
+                .field_normalization(&f)
+                .unwrap()
+                .expect("included fields are normalized");
             let (cs, c) = fx.tensors.f32(&format!("{case}.center.{f}"));
             let (_, s) = fx.tensors.f32(&format!("{case}.scale.{f}"));
-            assert_eq!(cs.iter().product::<usize>(), norm.center.len(), "{case} {f} shape {cs:?}");
+            assert_eq!(
+                cs.iter().product::<usize>(),
+                norm.center.len(),
+                "{case} {f} shape {cs:?}"
+            );
             assert_bits(&format!("{case} center {f}"), &norm.center, &c);
             assert_bits(&format!("{case} scale {f}"), &norm.scale, &s);
         }
@@ -112,15 +141,37 @@ fn normalize_and_denormalize_match_bitwise() {
         };
         run("input.actions_raw", "actions_normalized", actions, 2, false);
         run("input.proprio_raw", "proprio_normalized", proprio, 2, false);
-        run("input.full_window_actions_raw", "full_window_actions_normalized", actions, 5, false);
-        run("input.alt_anchor_actions_raw", "alt_anchor_actions_normalized", actions, 1, false);
-        run("input.model_output_normalized", "model_output_denormalized", actions, 2, true);
+        run(
+            "input.full_window_actions_raw",
+            "full_window_actions_normalized",
+            actions,
+            5,
+            false,
+        );
+        run(
+            "input.alt_anchor_actions_raw",
+            "alt_anchor_actions_normalized",
+            actions,
+            1,
+            false,
+        );
+        run(
+            "input.model_output_normalized",
+            "model_output_denormalized",
+            actions,
+            2,
+            true,
+        );
 
         // Round trip of the raw actions: README bound 7.5e-9.
         let (shape, x) = fx.tensors.f32("input.actions_raw");
         let y = per_field(&n, actions, &x, &shape, 2, false);
         let back = per_field(&n, actions, &y, &shape, 2, true);
-        let err = x.iter().zip(&back).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        let err = x
+            .iter()
+            .zip(&back)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
         assert!(err <= 7.5e-9, "{case}: round trip error {err:e}");
     }
 }
@@ -129,12 +180,30 @@ fn normalize_and_denormalize_match_bitwise() {
 fn stats_fields_outside_include_fields_pass_through() {
     let Some(fx) = fixture() else { return };
     let n = normalizer(&fx, "config_normalizer.yaml");
-    let ws = WindowShape { batch: 1, timesteps: 1, dim: 1 };
+    let ws = WindowShape {
+        batch: 1,
+        timesteps: 1,
+        dim: 1,
+    };
     // In stats.json but not included: returned unchanged.
-    let out = n.normalize("robot__actual__grippers__left::panda_hand", &[0.5], ws, Some(0)).unwrap();
+    let out = n
+        .normalize(
+            "robot__actual__grippers__left::panda_hand",
+            &[0.5],
+            ws,
+            Some(0),
+        )
+        .unwrap();
     assert_eq!(out, vec![0.5]);
     // Neither included nor in stats: an error naming the field.
-    let err = n.normalize("robot__actual__grippers__left::panda_hnd", &[0.5], ws, Some(0)).unwrap_err();
+    let err = n
+        .normalize(
+            "robot__actual__grippers__left::panda_hnd",
+            &[0.5],
+            ws,
+            Some(0),
+        )
+        .unwrap_err();
     assert!(matches!(err, PolicyError::UnknownField { ref field } if field.ends_with("panda_hnd")));
 }
 
@@ -162,7 +231,22 @@ fn a_window_longer_than_the_stats_is_refused() {
     let n = normalizer(&fx, "config_normalizer.yaml");
     let f = "robot__action__grippers__left::panda_hand";
     // 27 steps around anchor 2 would need stats rows [3, 30) of 26.
-    let ws = WindowShape { batch: 1, timesteps: 27, dim: 1 };
+    let ws = WindowShape {
+        batch: 1,
+        timesteps: 27,
+        dim: 1,
+    };
     let err = n.normalize(f, &[0.0; 27], ws, Some(2)).unwrap_err();
-    assert!(matches!(err, PolicyError::WindowOutOfRange { start: 3, end: 30, stats_timesteps: 26, .. }), "{err}");
+    assert!(
+        matches!(
+            err,
+            PolicyError::WindowOutOfRange {
+                start: 3,
+                end: 30,
+                stats_timesteps: 26,
+                ..
+            }
+        ),
+        "{err}"
+    );
 }

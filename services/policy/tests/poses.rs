@@ -7,8 +7,8 @@ mod common;
 
 use common::{assert_close, policy_io_dir, Tensors};
 use vla_policy::poses::{
-    apply_relative_pose, calculate_relative_pose, matmul4, matrix_to_rot6d, pose_to_9d, pose_to_absolute, rigid_inverse,
-    rot6d_to_matrix, to_pose_matrix, Mat3, Mat4,
+    apply_relative_pose, calculate_relative_pose, matmul4, matrix_to_rot6d, pose_to_9d,
+    pose_to_absolute, rigid_inverse, rot6d_to_matrix, to_pose_matrix, Mat3, Mat4,
 };
 
 fn fixture() -> Option<Tensors> {
@@ -57,9 +57,19 @@ fn rot6d_takes_rows_and_gram_schmidt_rebuilds_them() {
     let (_, want_r) = t.f64("rot.R_from_rot6d");
     for i in 0..16 {
         let got = matrix_to_rot6d(&mat3(&r[i * 9..]));
-        assert_eq!(got.to_vec(), want6[i * 6..(i + 1) * 6].to_vec(), "rot6d row {i}");
+        assert_eq!(
+            got.to_vec(),
+            want6[i * 6..(i + 1) * 6].to_vec(),
+            "rot6d row {i}"
+        );
         let back = rot6d_to_matrix(&got);
-        assert_close(&format!("R_from_rot6d {i}"), &flat3(&back), &want_r[i * 9..(i + 1) * 9], TOL, 0.0);
+        assert_close(
+            &format!("R_from_rot6d {i}"),
+            &flat3(&back),
+            &want_r[i * 9..(i + 1) * 9],
+            TOL,
+            0.0,
+        );
     }
     let (_, s6) = t.f64("rot.single_rot6d");
     assert_eq!(matrix_to_rot6d(&mat3(&r[27..36])).to_vec(), s6);
@@ -75,8 +85,15 @@ fn noisy_6d_inputs_become_proper_rotations() {
     let (_, det) = t.f64("gs.det");
     for i in 0..16 {
         let m = rot6d_to_matrix(&a6(&x[i * 6..]));
-        assert_close(&format!("gs {i}"), &flat3(&m), &want[i * 9..(i + 1) * 9], TOL, 0.0);
-        let d = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        assert_close(
+            &format!("gs {i}"),
+            &flat3(&m),
+            &want[i * 9..(i + 1) * 9],
+            TOL,
+            0.0,
+        );
+        let d = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
         assert!((d - det[i]).abs() < 1e-12, "det {i}: {d} vs {}", det[i]);
     }
@@ -97,7 +114,10 @@ fn degenerate_6d_inputs_follow_the_epsilon_rule() {
             11 => {
                 let bits: Vec<u64> = got.iter().map(|v| v.to_bits()).collect();
                 let want_bits: Vec<u64> = w.iter().map(|v| v.to_bits()).collect();
-                assert_eq!(bits, want_bits, "degenerate 11 bitwise: got {got:?}, want {w:?}");
+                assert_eq!(
+                    bits, want_bits,
+                    "degenerate 11 bitwise: got {got:?}, want {w:?}"
+                );
             }
             _ => assert_close(&format!("degenerate {i}"), &got, w, TOL, 0.0),
         }
@@ -114,8 +134,20 @@ fn pose_matrices_and_relative_poses_match() {
     let (_, ref_xyz) = t.f64("rel.ref_xyz");
     let (_, ref_rot) = t.f64("rel.ref_rot6d");
     let ref_m = to_pose_matrix(&a3(&ref_xyz), &a6(&ref_rot));
-    assert_close("ref pose", &flat4(&ref_m), &t.f64("rel.ref_pose_matrix").1, TOL, 0.0);
-    assert_close("single pose", &flat4(&ref_m), &t.f64("single.pose_matrix").1, TOL, 0.0);
+    assert_close(
+        "ref pose",
+        &flat4(&ref_m),
+        &t.f64("rel.ref_pose_matrix").1,
+        TOL,
+        0.0,
+    );
+    assert_close(
+        "single pose",
+        &flat4(&ref_m),
+        &t.f64("single.pose_matrix").1,
+        TOL,
+        0.0,
+    );
 
     let (_, poses) = t.f64("rel.pose_matrices");
     let (_, rel) = t.f64("rel.relative_pose_matrices");
@@ -127,19 +159,67 @@ fn pose_matrices_and_relative_poses_match() {
     let (_, rec_rot) = t.f64("rel.recomposed_rot6d");
     for i in 0..11 {
         let p = to_pose_matrix(&a3(&xyz[i * 3..]), &a6(&rot[i * 6..]));
-        assert_close(&format!("pose {i}"), &flat4(&p), &poses[i * 16..(i + 1) * 16], TOL, 0.0);
+        assert_close(
+            &format!("pose {i}"),
+            &flat4(&p),
+            &poses[i * 16..(i + 1) * 16],
+            TOL,
+            0.0,
+        );
         let r = calculate_relative_pose(&p, &ref_m).unwrap();
-        assert_close(&format!("relative {i}"), &flat4(&r), &rel[i * 16..(i + 1) * 16], TOL, 0.0);
+        assert_close(
+            &format!("relative {i}"),
+            &flat4(&r),
+            &rel[i * 16..(i + 1) * 16],
+            TOL,
+            0.0,
+        );
         let rr = matmul4(&rigid_inverse(&ref_m), &p);
-        assert_close(&format!("rigid {i}"), &flat4(&rr), &rel_rigid[i * 16..(i + 1) * 16], TOL, 0.0);
+        assert_close(
+            &format!("rigid {i}"),
+            &flat4(&rr),
+            &rel_rigid[i * 16..(i + 1) * 16],
+            TOL,
+            0.0,
+        );
         let (x9, r9) = pose_to_9d(&r);
-        assert_close(&format!("rel xyz {i}"), &x9, &rel_xyz[i * 3..(i + 1) * 3], TOL, 0.0);
-        assert_close(&format!("rel rot {i}"), &r9, &rel_rot[i * 6..(i + 1) * 6], TOL, 0.0);
+        assert_close(
+            &format!("rel xyz {i}"),
+            &x9,
+            &rel_xyz[i * 3..(i + 1) * 3],
+            TOL,
+            0.0,
+        );
+        assert_close(
+            &format!("rel rot {i}"),
+            &r9,
+            &rel_rot[i * 6..(i + 1) * 6],
+            TOL,
+            0.0,
+        );
         let back = apply_relative_pose(&mat4(&rel[i * 16..]), &ref_m);
-        assert_close(&format!("recomposed {i}"), &flat4(&back), &rec[i * 16..(i + 1) * 16], TOL, 0.0);
+        assert_close(
+            &format!("recomposed {i}"),
+            &flat4(&back),
+            &rec[i * 16..(i + 1) * 16],
+            TOL,
+            0.0,
+        );
         let (bx, br) = pose_to_9d(&back);
-        assert_close(&format!("rec xyz {i}"), &bx, &rec_xyz[i * 3..(i + 1) * 3], TOL, 0.0);
-        assert_close(&format!("rec rot {i}"), &br, &rec_rot[i * 6..(i + 1) * 6], TOL, 0.0);
+        assert_close(
+            &format!("rec xyz {i}"),
+            &bx,
+            &rec_xyz[i * 3..(i + 1) * 3],
+            TOL,
+            0.0,
+        );
+        assert_close(
+            &format!("rec rot {i}"),
+            &br,
+            &rec_rot[i * 6..(i + 1) * 6],
+            TOL,
+            0.0,
+        );
     }
 }
 
@@ -151,7 +231,13 @@ fn a_far_non_orthonormal_reference_still_matches() {
     let (_, fx) = t.f64("rel_far.ref_xyz");
     let (_, fr) = t.f64("rel_far.ref_rot6d_noisy");
     let ref_m = to_pose_matrix(&a3(&fx), &a6(&fr));
-    assert_close("far ref", &flat4(&ref_m), &t.f64("rel_far.ref_pose_matrix").1, 1e-12, 0.0);
+    assert_close(
+        "far ref",
+        &flat4(&ref_m),
+        &t.f64("rel_far.ref_pose_matrix").1,
+        1e-12,
+        0.0,
+    );
     let (_, rel) = t.f64("rel_far.relative_pose_matrices");
     let (_, rx) = t.f64("rel_far.relative_xyz");
     let (_, rr) = t.f64("rel_far.relative_rot6d");
@@ -161,13 +247,43 @@ fn a_far_non_orthonormal_reference_still_matches() {
         let p = to_pose_matrix(&a3(&xyz[i * 3..]), &a6(&rot[i * 6..]));
         let r = calculate_relative_pose(&p, &ref_m).unwrap();
         // Translations of ~1e3 m: 1e-12 relative.
-        assert_close(&format!("far rel {i}"), &flat4(&r), &rel[i * 16..(i + 1) * 16], 1e-12, 1e-12);
+        assert_close(
+            &format!("far rel {i}"),
+            &flat4(&r),
+            &rel[i * 16..(i + 1) * 16],
+            1e-12,
+            1e-12,
+        );
         let (x9, r9) = pose_to_9d(&r);
-        assert_close(&format!("far rel xyz {i}"), &x9, &rx[i * 3..(i + 1) * 3], 1e-12, 1e-12);
-        assert_close(&format!("far rel rot {i}"), &r9, &rr[i * 6..(i + 1) * 6], 1e-12, 0.0);
+        assert_close(
+            &format!("far rel xyz {i}"),
+            &x9,
+            &rx[i * 3..(i + 1) * 3],
+            1e-12,
+            1e-12,
+        );
+        assert_close(
+            &format!("far rel rot {i}"),
+            &r9,
+            &rr[i * 6..(i + 1) * 6],
+            1e-12,
+            0.0,
+        );
         let (bx, br) = pose_to_9d(&apply_relative_pose(&mat4(&rel[i * 16..]), &ref_m));
-        assert_close(&format!("far rec xyz {i}"), &bx, &cx[i * 3..(i + 1) * 3], 1e-12, 1e-12);
-        assert_close(&format!("far rec rot {i}"), &br, &cr[i * 6..(i + 1) * 6], 1e-12, 0.0);
+        assert_close(
+            &format!("far rec xyz {i}"),
+            &bx,
+            &cx[i * 3..(i + 1) * 3],
+            1e-12,
+            1e-12,
+        );
+        assert_close(
+            &format!("far rec rot {i}"),
+            &br,
+            &cr[i * 6..(i + 1) * 6],
+            1e-12,
+            0.0,
+        );
     }
 }
 
@@ -182,7 +298,19 @@ fn server_decode_path_matches_after_f32_round_trip() {
     let (_, ar) = t.f64("decode.absolute_rot6d");
     for i in 0..11 {
         let (x, r) = pose_to_absolute(&a3(&rx[i * 3..]), &a6(&rr[i * 6..]), &a3(&fx), &a6(&fr));
-        assert_close(&format!("abs xyz {i}"), &x, &ax[i * 3..(i + 1) * 3], TOL, 0.0);
-        assert_close(&format!("abs rot {i}"), &r, &ar[i * 6..(i + 1) * 6], TOL, 0.0);
+        assert_close(
+            &format!("abs xyz {i}"),
+            &x,
+            &ax[i * 3..(i + 1) * 3],
+            TOL,
+            0.0,
+        );
+        assert_close(
+            &format!("abs rot {i}"),
+            &r,
+            &ar[i * 6..(i + 1) * 6],
+            TOL,
+            0.0,
+        );
     }
 }

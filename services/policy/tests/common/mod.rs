@@ -18,7 +18,10 @@ pub fn policy_io_dir() -> Option<PathBuf> {
     if std::env::var("CI").as_deref() == Ok("true") {
         panic!("golden fixtures not found at {} (CI=true)", dir.display());
     }
-    eprintln!("notice: golden fixtures not found at {}; skipping", dir.display());
+    eprintln!(
+        "notice: golden fixtures not found at {}; skipping",
+        dir.display()
+    );
     None
 }
 
@@ -36,29 +39,49 @@ pub struct Raw<'a> {
 
 impl Tensors {
     pub fn open(path: &std::path::Path) -> Self {
-        Self { bytes: std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())) }
+        Self {
+            bytes: std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+        }
     }
 
     pub fn raw(&self, name: &str) -> Raw<'_> {
         let st = safetensors::SafeTensors::deserialize(&self.bytes).expect("valid safetensors");
-        let t = st.tensor(name).unwrap_or_else(|e| panic!("tensor {name}: {e}"));
+        let t = st
+            .tensor(name)
+            .unwrap_or_else(|e| panic!("tensor {name}: {e}"));
         let (start, len) = {
             let base = self.bytes.as_ptr() as usize;
             (t.data().as_ptr() as usize - base, t.data().len())
         };
-        Raw { shape: t.shape().to_vec(), dtype: t.dtype(), data: &self.bytes[start..start + len] }
+        Raw {
+            shape: t.shape().to_vec(),
+            dtype: t.dtype(),
+            data: &self.bytes[start..start + len],
+        }
     }
 
     pub fn f32(&self, name: &str) -> (Vec<usize>, Vec<f32>) {
         let r = self.raw(name);
         assert_eq!(r.dtype, safetensors::Dtype::F32, "{name}");
-        (r.shape, r.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        (
+            r.shape,
+            r.data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+        )
     }
 
     pub fn f64(&self, name: &str) -> (Vec<usize>, Vec<f64>) {
         let r = self.raw(name);
         assert_eq!(r.dtype, safetensors::Dtype::F64, "{name}");
-        (r.shape, r.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect())
+        (
+            r.shape,
+            r.data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+        )
     }
 
     pub fn u8(&self, name: &str) -> (Vec<usize>, Vec<u8>) {
@@ -71,7 +94,10 @@ impl Tensors {
 /// Largest absolute difference, asserting equal lengths.
 pub fn max_abs_diff(what: &str, got: &[f64], want: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len(), "{what}: length");
-    got.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
+    got.iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max)
 }
 
 /// Asserts `|got − want| <= atol + rtol·|want|` everywhere.
