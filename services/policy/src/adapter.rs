@@ -55,17 +55,17 @@ pub struct ImageSlot {
 /// Everything the model needs for one replan (batch size 1).
 #[derive(Debug, Clone)]
 pub struct ModelInputs {
-    /// Normalized actions [T, A]; past rows are the last executed actions.
+    /// Normalized actions `[T, A]`; past rows are the last executed actions.
     pub actions: Vec<f32>,
-    /// [T, A].
+    /// `[T, A]`.
     pub actions_shape: [usize; 2],
-    /// Normalized proprioception [past + 1, P].
+    /// Normalized proprioception `[past + 1, P]`.
     pub proprioception: Vec<f32>,
-    /// [past + 1, P].
+    /// `[past + 1, P]`.
     pub proprioception_shape: [usize; 2],
-    /// [T]: true where an action row is a real past action to inpaint.
+    /// `[T]`: true where an action row is a real past action to inpaint.
     pub past_mask: Vec<bool>,
-    /// Processor output [N, 3, H, W].
+    /// Processor output `[N, 3, H, W]`.
     pub pixel_values: PixelValues,
     /// The uint8 images given to the processor, in slot order.
     pub images: Vec<RgbImage>,
@@ -82,7 +82,7 @@ pub struct ModelInputs {
 pub struct ReplanRecord {
     /// Reference values by actual field name.
     pub reference: BTreeMap<String, Vec<f64>>,
-    /// Per field, the f32 window before normalization ([T, d] for actions, [past + 1, d] for
+    /// Per field, the f32 window before normalization (`[T, d]` for actions, `[past + 1, d]` for
     /// proprio), relative fields already encoded.
     pub lowdim_before_normalization: Vec<(String, Vec<f32>)>,
     /// The absolute action buffer right after decoding the chunk.
@@ -213,7 +213,7 @@ impl PolicySession {
     }
 
     /// Runs one policy step. `model` receives the inputs at a replan and returns the normalized
-    /// chunk [T, A] (row-major, past rows included).
+    /// chunk `[T, A]` (row-major, past rows included).
     pub fn step<F, E>(
         &mut self,
         obs: &Observation,

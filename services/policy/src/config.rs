@@ -89,10 +89,10 @@ impl NormalizationMethod {
 /// Whether statistics are one vector for all timesteps or one row per timestep.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 pub enum NormalizationScope {
-    /// Stats of shape [D], broadcast over time.
+    /// Stats of shape `[D]`, broadcast over time.
     #[serde(rename = "global")]
     Global,
-    /// Stats of shape [T_stats, D], cropped around the anchor.
+    /// Stats of shape `[T_stats, D]`, cropped around the anchor.
     #[serde(rename = "per_timestep")]
     PerTimestep,
 }
@@ -474,7 +474,7 @@ impl PreprocessingConfig {
     }
 }
 
-/// One field's entry in stats.json. Global statistics are [D]; `*_per_timestep` are [T_stats, D].
+/// One field's entry in stats.json. Global statistics are `[D]`; `*_per_timestep` are `[T_stats, D]`.
 /// Values are kept as the f64 the JSON holds; the normalizer rounds them to f32 as torch does.
 #[derive(Debug, Clone, Default, PartialEq, Deserialize)]
 #[allow(missing_docs)]

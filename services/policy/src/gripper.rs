@@ -37,7 +37,7 @@ pub struct GripperDecision {
     pub field: String,
     /// The value before debouncing.
     pub raw: f64,
-    /// `u`, the value in [0, 1] space used against the thresholds.
+    /// `u`, the value in `[0, 1]` space used against the thresholds.
     pub normalized: f64,
     /// State before this value (`None` right after a reset); true = open.
     pub state_before: Option<bool>,
@@ -57,7 +57,7 @@ pub struct GripperDebouncer {
 }
 
 impl GripperDebouncer {
-    /// A debouncer over `fields` with the given thresholds in [0, 1] space.
+    /// A debouncer over `fields` with the given thresholds in `[0, 1]` space.
     pub fn new(fields: Vec<GripperField>, open_threshold: f64, close_threshold: f64) -> Self {
         let state = vec![None; fields.len()];
         Self {

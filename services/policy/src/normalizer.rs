@@ -3,7 +3,7 @@
 //! What it owns: turning [`NormalizationParams`] plus [`Stats`] into a per-field center and
 //! scale (computed once, in f32, the way the reference's torch code does), cropping per-timestep
 //! statistics around the anchor, and applying `(x − c) / s` or `x · s + c`. It knows nothing
-//! about poses or robots; callers hand it f32 windows of shape [B, T, D].
+//! about poses or robots; callers hand it f32 windows of shape `[B, T, D]`.
 //!
 //! Spec: foundry-vla.md §3 ("Method used by the LBM presets", "Per-timestep alignment",
 //! "Which fields"); golden README `policy_io` → `normalization.safetensors`, whose formula box
@@ -35,7 +35,7 @@ use crate::error::{PolicyError, Result};
 
 const SKIP_KEYWORDS: [&str; 5] = ["text", "language", "instruction", "mask", "valid"];
 
-/// Center and scale of one normalized field, uncropped: [D] for global scope, [T_stats, D]
+/// Center and scale of one normalized field, uncropped: `[D]` for global scope, `[T_stats, D]`
 /// row-major for per-timestep scope.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FieldNormalization {
@@ -167,7 +167,7 @@ impl RoboticsNormalizer {
         })
     }
 
-    /// `normalize_tensor`: `(x − c) / s` over a [B, T, D] window whose timestep `anchor` is "now".
+    /// `normalize_tensor`: `(x − c) / s` over a `[B, T, D]` window whose timestep `anchor` is "now".
     /// Fields that are not normalized come back unchanged.
     pub fn normalize(
         &self,

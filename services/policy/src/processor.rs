@@ -1,5 +1,5 @@
 //! The SmolVLM2 image processor on the 224 crops: resize, square to the encoder size, rescale
-//! and normalize into `pixel_values` [N, 3, H, W] f32.
+//! and normalize into `pixel_values` `[N, 3, H, W]` f32.
 //!
 //! What it owns: [`SmolVlmImageConfig`] (from the processor folder's `preprocessor_config.json`,
 //! with the checkpoint's `processor_kwargs` applied on top) and [`SmolVlmImageProcessor`], in its
@@ -225,10 +225,10 @@ impl SmolVlmImageConfig {
     }
 }
 
-/// `pixel_values` of one sample: [N, 3, H, W] row-major f32.
+/// `pixel_values` of one sample: `[N, 3, H, W]` row-major f32.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PixelValues {
-    /// Shape [N, 3, H, W].
+    /// Shape `[N, 3, H, W]`.
     pub shape: [usize; 4],
     /// The values.
     pub data: Vec<f32>,
@@ -325,7 +325,7 @@ impl SmolVlmImageProcessor {
         Ok(self.resize(&first, w2, h2))
     }
 
-    /// Processes the images of one sample into `pixel_values` [N, 3, H, W].
+    /// Processes the images of one sample into `pixel_values` `[N, 3, H, W]`.
     pub fn process(&self, images: &[RgbImage]) -> Result<PixelValues> {
         let mut data = Vec::new();
         let mut hw = None;

@@ -26,7 +26,7 @@ use crate::prompt::{ChatTemplate, PromptProcessor};
 pub struct PolicyOptions {
     /// Replan when the per-client counter modulo this equals this − 1.
     pub open_loop_steps: usize,
-    /// Closed → open when the [0, 1] gripper value rises above this.
+    /// Closed → open when the `[0, 1]` gripper value rises above this.
     pub gripper_open_threshold: f64,
     /// Open → closed when it falls below this.
     pub gripper_close_threshold: f64,

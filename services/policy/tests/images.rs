@@ -352,8 +352,14 @@ fn corrupt_truncated_and_odd_images_are_typed_errors() {
     ));
 
     // Oversized images are refused from the header, before decoding pixels.
-    let wide = encode(&image::DynamicImage::ImageRgb8(synthetic(9000, 1)), image::ImageFormat::Png);
-    assert!(matches!(decode_image("c", &enc, &wide), Err(E::ImageDimensions { width: 9000, .. })));
+    let wide = encode(
+        &image::DynamicImage::ImageRgb8(synthetic(9000, 1)),
+        image::ImageFormat::Png,
+    );
+    assert!(matches!(
+        decode_image("c", &enc, &wide),
+        Err(E::ImageDimensions { width: 9000, .. })
+    ));
 
     // 16-bit PNGs are not camera RGB8.
     let deep = image::DynamicImage::ImageRgb16(image::ImageBuffer::from_pixel(
