@@ -17,7 +17,10 @@ use vla_runtime::RuntimeError;
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn load(dir: &Path) -> (FoundryVla, Vec<SampleInputs>) {
@@ -34,7 +37,9 @@ fn scratch(name: &str) -> PathBuf {
 
 #[test]
 fn a_batch_of_two_samples_gives_each_the_result_it_gets_alone() {
-    let Some(dir) = golden_dir("tiny_concat_bidir") else { return };
+    let Some(dir) = golden_dir("tiny_concat_bidir") else {
+        return;
+    };
     let (model, samples) = load(&dir);
     assert_eq!(samples.len(), 2);
     let together = model.generate(&samples, 10, None).unwrap();
@@ -48,7 +53,9 @@ fn a_batch_of_two_samples_gives_each_the_result_it_gets_alone() {
 
 #[test]
 fn prompts_of_different_lengths_are_packed_without_changing_results() {
-    let Some(dir) = golden_dir("tiny_add_causal") else { return };
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
     let (model, samples) = load(&dir);
     let long = samples[0].clone();
     // A shorter instruction: drop three text tokens just before the closing `<end_of_utterance>`.
@@ -65,12 +72,17 @@ fn prompts_of_different_lengths_are_packed_without_changing_results() {
         assert_eq!(d, 0.0, "request {i}: batched differs from alone");
     }
     let differs = max_diff(&together[..per], &together[per..2 * per]);
-    assert!(differs > 1e-3, "the two prompts should give different actions");
+    assert!(
+        differs > 1e-3,
+        "the two prompts should give different actions"
+    );
 }
 
 #[test]
 fn the_serving_path_equals_the_fully_traced_path() {
-    let Some(dir) = golden_dir("real_geometry") else { return };
+    let Some(dir) = golden_dir("real_geometry") else {
+        return;
+    };
     let (model, samples) = load(&dir);
     let fast = model.generate(&samples, 8, None).unwrap();
     let mut trace = Trace::new();
@@ -87,52 +99,83 @@ fn input_error(result: Result<Vec<f32>, RuntimeError>) -> (String, String) {
 
 #[test]
 fn bad_requests_get_errors_naming_the_tensor() {
-    let Some(dir) = golden_dir("tiny_add_causal") else { return };
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
     let (model, samples) = load(&dir);
     let good = samples[0].clone();
 
     let mut fewer_images = good.clone();
     fewer_images.image_count -= 1;
     let per_image = 3 * good.image_height * good.image_width;
-    fewer_images.pixel_values.truncate(fewer_images.image_count * per_image);
+    fewer_images
+        .pixel_values
+        .truncate(fewer_images.image_count * per_image);
     let (name, message) = input_error(model.generate(&[fewer_images], 8, None));
     assert_eq!(name, "input_ids");
     assert!(message.contains("placeholders"), "{message}");
 
     let mut bad_id = good.clone();
     bad_id.input_ids[3] = 100_000;
-    assert_eq!(input_error(model.generate(&[bad_id], 8, None)).0, "input_ids");
+    assert_eq!(
+        input_error(model.generate(&[bad_id], 8, None)).0,
+        "input_ids"
+    );
 
     let mut action_token_in_prompt = good.clone();
     action_token_in_prompt.input_ids[3] = model.config.action_token_id();
-    assert_eq!(input_error(model.generate(&[action_token_in_prompt], 8, None)).0, "input_ids");
+    assert_eq!(
+        input_error(model.generate(&[action_token_in_prompt], 8, None)).0,
+        "input_ids"
+    );
 
     let mut nan = good.clone();
     nan.pixel_values[10] = f32::NAN;
-    assert_eq!(input_error(model.generate(&[nan], 8, None)).0, "pixel_values");
+    assert_eq!(
+        input_error(model.generate(&[nan], 8, None)).0,
+        "pixel_values"
+    );
 
     let mut short_pixels = good.clone();
     short_pixels.pixel_values.pop();
-    assert_eq!(input_error(model.generate(&[short_pixels], 8, None)).0, "pixel_values");
+    assert_eq!(
+        input_error(model.generate(&[short_pixels], 8, None)).0,
+        "pixel_values"
+    );
 
     let mut proprio = good.clone();
     proprio.proprio.push(0.0);
-    assert_eq!(input_error(model.generate(&[proprio], 8, None)).0, "proprioception");
+    assert_eq!(
+        input_error(model.generate(&[proprio], 8, None)).0,
+        "proprioception"
+    );
 
     let mut inf_noise = good.clone();
     inf_noise.noise[40] = f32::INFINITY;
-    assert_eq!(input_error(model.generate(&[inf_noise], 8, None)).0, "noise");
+    assert_eq!(
+        input_error(model.generate(&[inf_noise], 8, None)).0,
+        "noise"
+    );
 
     let mut mask = good.clone();
     mask.past_mask.pop();
     assert_eq!(input_error(model.generate(&[mask], 8, None)).0, "past_mask");
 
-    assert_eq!(input_error(model.generate(&[good.clone()], 0, None)).0, "flow_steps");
+    assert_eq!(
+        input_error(model.generate(&[good.clone()], 0, None)).0,
+        "flow_steps"
+    );
     assert_eq!(input_error(model.generate(&[], 8, None)).0, "batch");
 }
 
 /// Copies a set's two config files into a scratch folder with one textual substitution.
-fn config_with(dir: &Path, file: &str, from: &str, to: &str, tag: &str) -> Result<FoundryVlaConfig, RuntimeError> {
+fn config_with(
+    dir: &Path,
+    file: &str,
+    from: &str,
+    to: &str,
+    tag: &str,
+) -> Result<FoundryVlaConfig, RuntimeError> {
     let out = scratch(tag);
     for name in ["config.yaml", "vlm_config_model.yaml"] {
         let text = std::fs::read_to_string(dir.join(name)).unwrap();
@@ -159,23 +202,83 @@ fn config_field(result: Result<FoundryVlaConfig, RuntimeError>) -> String {
 
 #[test]
 fn unknown_or_inconsistent_config_values_are_errors_naming_the_field() {
-    let Some(dir) = golden_dir("tiny_add_causal") else { return };
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
     let cases = [
-        ("config.yaml", "num_vlm_layers_to_use: 4", "num_vlm_layers_to_use: 9", "num_vlm_layers_to_use"),
-        ("config.yaml", "diffusion_step_conditioning: add", "diffusion_step_conditioning: film", "diffusion_step_conditioning"),
-        ("config.yaml", "  - -1.5\n    - 1.5", "  - 1.5\n    - -1.5", "clamp_range"),
-        ("config.yaml", "use_flow_matching_scheduler: true", "use_flow_matching_scheduler: false", "use_flow_matching_scheduler"),
-        ("config.yaml", "img_num_tokens: 4", "img_num_tokens: 64", "img_num_tokens"),
-        ("vlm_config_model.yaml", "norm_type: default_layer_norm", "norm_type: rms_norm", "norm_type"),
-        ("vlm_config_model.yaml", "projector_pixel_shuffle_factor: 2", "projector_pixel_shuffle_factor: 3", "projector_pixel_shuffle_factor"),
-        ("vlm_config_model.yaml", "image_token_id: 256", "image_token_id: 999", "image_token_id"),
-        ("vlm_config_model.yaml", "n_heads: 4", "n_heads: 5", "n_heads"),
-        ("vlm_config_model.yaml", "ffn_type: swiglu", "ffn_type: gelu", "ffn_type"),
-        ("vlm_config_model.yaml", "patch_size: 14", "patch_sizes: 14", "parse: "),
+        (
+            "config.yaml",
+            "num_vlm_layers_to_use: 4",
+            "num_vlm_layers_to_use: 9",
+            "num_vlm_layers_to_use",
+        ),
+        (
+            "config.yaml",
+            "diffusion_step_conditioning: add",
+            "diffusion_step_conditioning: film",
+            "diffusion_step_conditioning",
+        ),
+        (
+            "config.yaml",
+            "  - -1.5\n    - 1.5",
+            "  - 1.5\n    - -1.5",
+            "clamp_range",
+        ),
+        (
+            "config.yaml",
+            "use_flow_matching_scheduler: true",
+            "use_flow_matching_scheduler: false",
+            "use_flow_matching_scheduler",
+        ),
+        (
+            "config.yaml",
+            "img_num_tokens: 4",
+            "img_num_tokens: 64",
+            "img_num_tokens",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "norm_type: default_layer_norm",
+            "norm_type: rms_norm",
+            "norm_type",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "projector_pixel_shuffle_factor: 2",
+            "projector_pixel_shuffle_factor: 3",
+            "projector_pixel_shuffle_factor",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "image_token_id: 256",
+            "image_token_id: 999",
+            "image_token_id",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "n_heads: 4",
+            "n_heads: 5",
+            "n_heads",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "ffn_type: swiglu",
+            "ffn_type: gelu",
+            "ffn_type",
+        ),
+        (
+            "vlm_config_model.yaml",
+            "patch_size: 14",
+            "patch_sizes: 14",
+            "parse: ",
+        ),
     ];
     for (i, (file, from, to, field)) in cases.iter().enumerate() {
         let got = config_field(config_with(&dir, file, from, to, &format!("cfg{i}")));
-        assert!(got.contains(field), "case {i} ({to}): error names `{got}`, expected `{field}`");
+        assert!(
+            got.contains(field),
+            "case {i} ({to}): error names `{got}`, expected `{field}`"
+        );
     }
 }
 
@@ -188,7 +291,11 @@ fn load_edited(dir: &Path, tag: &str, edit: impl Fn(&mut Vec<NamedTensor>)) -> R
         .into_iter()
         .map(|k| {
             let (shape, data) = w.get_any(&k).unwrap();
-            NamedTensor { name: k, shape, data: TensorData::F32(data) }
+            NamedTensor {
+                name: k,
+                shape,
+                data: TensorData::F32(data),
+            }
         })
         .collect();
     edit(&mut tensors);
@@ -207,25 +314,40 @@ fn load_edited(dir: &Path, tag: &str, edit: impl Fn(&mut Vec<NamedTensor>)) -> R
 
 #[test]
 fn missing_or_misshapen_weights_are_errors_naming_the_key() {
-    let Some(dir) = golden_dir("tiny_add_causal") else { return };
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
     let key = "vision_language_backbone._model.transformer.layers.2.feed_forward.w3.weight";
     let missing = load_edited(&dir, "missing", |t| t.retain(|x| x.name != key));
-    assert!(matches!(&missing, RuntimeError::MissingTensor { key: k } if k == key), "{missing}");
+    assert!(
+        matches!(&missing, RuntimeError::MissingTensor { key: k } if k == key),
+        "{missing}"
+    );
     let misshapen = load_edited(&dir, "misshapen", |t| {
-        let x = t.iter_mut().find(|x| x.name == "action_encode.weight").unwrap();
+        let x = t
+            .iter_mut()
+            .find(|x| x.name == "action_encode.weight")
+            .unwrap();
         x.shape = vec![x.shape[1], x.shape[0]];
     });
     assert!(
         matches!(&misshapen, RuntimeError::ShapeMismatch { key, .. } if key == "action_encode.weight"),
         "{misshapen}"
     );
-    let no_time_table = load_edited(&dir, "notime", |t| t.retain(|x| x.name != "time_encoding.weight"));
-    assert!(no_time_table.to_string().contains("time_encoding.weight"), "{no_time_table}");
+    let no_time_table = load_edited(&dir, "notime", |t| {
+        t.retain(|x| x.name != "time_encoding.weight")
+    });
+    assert!(
+        no_time_table.to_string().contains("time_encoding.weight"),
+        "{no_time_table}"
+    );
 }
 
 #[test]
 fn bf16_and_f16_checkpoints_load_and_stay_close_to_f32() {
-    let Some(dir) = golden_dir("tiny_add_causal") else { return };
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
     let (model, samples) = load(&dir);
     let reference = model.generate(&samples, 8, None).unwrap();
     let file = WeightFile::open(&dir.join("model.safetensors")).unwrap();
@@ -235,7 +357,11 @@ fn bf16_and_f16_checkpoints_load_and_stay_close_to_f32() {
         .into_iter()
         .map(|k| {
             let (shape, data) = w.get_any(&k).unwrap();
-            NamedTensor { name: k, shape, data: TensorData::F32(data) }
+            NamedTensor {
+                name: k,
+                shape,
+                data: TensorData::F32(data),
+            }
         })
         .collect();
     let out = scratch("bf16");
@@ -243,7 +369,10 @@ fn bf16_and_f16_checkpoints_load_and_stay_close_to_f32() {
         std::fs::copy(dir.join(name), out.join(name)).unwrap();
     }
     write_safetensors(&out.join("model.safetensors"), &tensors, StoreAs::Bf16).unwrap();
-    let bf16 = FoundryVla::load(&out).unwrap().generate(&samples, 8, None).unwrap();
+    let bf16 = FoundryVla::load(&out)
+        .unwrap()
+        .generate(&samples, 8, None)
+        .unwrap();
     std::fs::remove_dir_all(&out).ok();
     let d = max_diff(&bf16, &reference);
     assert!(d > 0.0 && d < 0.5, "bf16 weights moved actions by {d}");

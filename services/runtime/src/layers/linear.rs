@@ -202,8 +202,12 @@ mod tests {
     #[test]
     fn each_row_is_bitwise_independent_of_the_rows_around_it() {
         let (k, n) = (96, 40);
-        let a: Vec<f32> = (0..50 * k).map(|i| ((i * 104729 % 997) as f32 - 498.0) / 600.0).collect();
-        let b: Vec<f32> = (0..n * k).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 700.0).collect();
+        let a: Vec<f32> = (0..50 * k)
+            .map(|i| ((i * 104729 % 997) as f32 - 498.0) / 600.0)
+            .collect();
+        let b: Vec<f32> = (0..n * k)
+            .map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 700.0)
+            .collect();
         let mut all = vec![0.0; 50 * n];
         matmul_transposed(&a, 50, k, &b, n, &mut all, false);
         for m in [1, 2, 3, 17] {

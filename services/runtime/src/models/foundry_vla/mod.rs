@@ -13,6 +13,7 @@
 
 pub mod action_head;
 pub mod config;
+pub mod init;
 pub mod llm;
 pub mod transformer;
 pub mod vision;
