@@ -96,6 +96,10 @@ pub mod tensor_names {
     pub const NOISE: &str = "noise";
     /// The action chunk of a successful reply, `[T, A]` f32.
     pub const ACTIONS: &str = "actions";
+    /// Vision → LLM: one request's image-token embeddings `[n_images · tokens, llm_dim]` f32.
+    pub const IMAGE_TOKENS: &str = "image_tokens";
+    /// LLM → flow: one request's backbone conditioning `[k · llm_dim]` f32.
+    pub const CONDITIONING: &str = "conditioning";
 }
 
 /// A robot's request for one action chunk (robot → router, on `vla/<fleet>/infer/<model>`).
