@@ -12,7 +12,7 @@
 //! - **Micro-kernel**: up to 6 rows × 4 strips (64 columns) of accumulators, 24 ZMM; per pair of `k`,
 //!   4 loads of W (one 64-byte row of each strip), 6 broadcasts of A and 24 `VDPBF16PS`. Column tails
 //!   use masked loads/stores of `out`; the packed W is zero-padded so padded lanes stay finite.
-//! - **Cache blocking**: `K` in blocks of [`KC`] so the 4-strip slice of W (16 KiB) stays in L1 while
+//! - **Cache blocking**: `K` in blocks of [`KC`] so the 4-strip slice of W (32 KiB) stays in L1 while
 //!   every row group of the block uses it; `N` in blocks of [`NC_STRIPS`] so the block's `out` stays in L2
 //!   across the `K` blocks.
 

@@ -42,6 +42,13 @@
 //!   bf16 arithmetic below 1.2e-38 per term.
 //! - NaN and infinity propagate as in IEEE arithmetic.
 //!
+//! # Memory
+//!
+//! A [`PackedWeight`] holds `⌈n/16⌉·16 × ⌈k/32⌉·32` bf16 values (2 bytes per weight for every
+//! Foundry-VLA shape), allocated once; packing allocates nothing else. Each thread that runs products
+//! keeps one activation panel (at most 512 rows × `k` bf16, e.g. 8 MiB at k = 8192) and, for AMX, one
+//! accumulator block (≤ 1 MiB) cached for reuse, so steady-state products do not allocate.
+//!
 //! # Threads
 //!
 //! Products use rayon's current pool, split over rows when there are many and over output columns
@@ -208,16 +215,17 @@ pub fn matmul_bf16(
     if m == 0 {
         return Ok(());
     }
-    // SAFETY (all arms): the kind's detection passed just above, which is the drivers' only extra
-    // requirement; lengths were checked against m, n, k.
     match w.kind() {
+        // SAFETY: the portable kernel needs no CPU feature; lengths were checked against m, n, k.
         KernelKind::Portable => unsafe {
             driver::run::<portable::Portable>(a, m, w, out, accumulate)
         },
+        // SAFETY: AVX-512 BF16 detection passed just above (`kernel_available`); lengths checked.
         #[cfg(target_arch = "x86_64")]
         KernelKind::Avx512Bf16 => unsafe {
             driver::run::<avx512::Avx512Bf16>(a, m, w, out, accumulate)
         },
+        // SAFETY: AMX detection (CPU flags, XCR0, Linux permission) passed just above; lengths checked.
         #[cfg(target_arch = "x86_64")]
         KernelKind::Amx => unsafe { driver::run::<amx::Amx>(a, m, w, out, accumulate) },
         #[cfg(not(target_arch = "x86_64"))]
