@@ -4,7 +4,6 @@
 //! Runs on the golden vat_tiny weights when present (their conditioning makes every tensor
 //! matter) and on a seeded `vat-tiny` init folder otherwise, so it never skips.
 
-
 use std::path::PathBuf;
 
 use vla_runtime::models::vat::init::{write_model, Preset};
@@ -72,7 +71,11 @@ fn folded_and_unfolded_film_agree_bitwise_on_every_task() {
     assert_eq!(a, b, "folded FiLM must not change the actions");
     assert_eq!(folded_later.forward(&batch, None).unwrap(), a);
     for name in ["film_gamma", "film_beta", "act_modulated"] {
-        assert_eq!(ta.get(name).unwrap().data, tb.get(name).unwrap().data, "{name}");
+        assert_eq!(
+            ta.get(name).unwrap().data,
+            tb.get(name).unwrap().data,
+            "{name}"
+        );
     }
     if temp {
         std::fs::remove_dir_all(&dir).ok();
@@ -82,7 +85,10 @@ fn folded_and_unfolded_film_agree_bitwise_on_every_task() {
 #[test]
 fn a_batch_of_two_with_different_tasks_equals_each_sample_alone() {
     let (dir, temp) = folder();
-    for options in [LoadOptions { fold_film: false }, LoadOptions { fold_film: true }] {
+    for options in [
+        LoadOptions { fold_film: false },
+        LoadOptions { fold_film: true },
+    ] {
         let model = VatModel::load_with(&dir, options).unwrap();
         let (p0, p1) = (pixels(&model, 0), pixels(&model, 1));
         let (s0, s1) = (input(&model, &p0, 3), input(&model, &p1, 7));
@@ -103,7 +109,10 @@ fn a_batch_of_two_with_different_tasks_equals_each_sample_alone() {
             .zip(&other_task)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0f32, f32::max);
-        assert!(moved > 1e-3, "FiLM must change the actions, moved only {moved}");
+        assert!(
+            moved > 1e-3,
+            "FiLM must change the actions, moved only {moved}"
+        );
     }
     if temp {
         std::fs::remove_dir_all(&dir).ok();

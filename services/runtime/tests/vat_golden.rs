@@ -108,12 +108,15 @@ fn load(dir: &Path) -> (VatModel, WeightFile) {
 }
 
 fn golden_f32(w: &Weights, name: &str) -> (Vec<usize>, Vec<f32>) {
-    w.get_any(name).unwrap_or_else(|e| panic!("golden `{name}`: {e}"))
+    w.get_any(name)
+        .unwrap_or_else(|e| panic!("golden `{name}`: {e}"))
 }
 
 #[test]
 fn vat_tiny_matches_the_reference_on_every_intermediate() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let meta = meta(&dir);
     let (model, golden_file) = load(&dir);
     let golden = golden_file.weights().unwrap();
@@ -128,7 +131,11 @@ fn vat_tiny_matches_the_reference_on_every_intermediate() {
         .expect("meta.tensors.intermediates")
         .keys()
         .collect();
-    assert!(names.len() >= 26, "meta lists only {} intermediates", names.len());
+    assert!(
+        names.len() >= 26,
+        "meta lists only {} intermediates",
+        names.len()
+    );
     let unnormalized = model.unnormalize(&normalized).unwrap();
     let env = model.env_actions(&unnormalized).unwrap();
     let mut report = Vec::new();
@@ -137,11 +144,20 @@ fn vat_tiny_matches_the_reference_on_every_intermediate() {
             // A drift reference for bf16 autocast, not a parity target (README).
             "actions_unnormalized_bf16_autocast_cpu" => continue,
             "actions_unnormalized" | "env_actions" => {
-                let got = if name == "env_actions" { &env } else { &unnormalized };
+                let got = if name == "env_actions" {
+                    &env
+                } else {
+                    &unnormalized
+                };
                 let (shape, want) = f64s(&dir, name);
                 assert_eq!(shape, vec![2, 4, 7], "shape of `{name}`");
                 let (ratio, at) = worst_ratio_f64(got, &want, ATOL, RTOL);
-                assert!(ratio <= 1.0, "`{name}` at {at}: {} vs {}", got[at], want[at]);
+                assert!(
+                    ratio <= 1.0,
+                    "`{name}` at {at}: {} vs {}",
+                    got[at],
+                    want[at]
+                );
                 report.push(format!("{name}: {ratio:.3}"));
                 continue;
             }
@@ -164,26 +180,45 @@ fn vat_tiny_matches_the_reference_on_every_intermediate() {
             }
         }
     }
-    eprintln!("vat_tiny: worst ratio to the default tolerance: {}", report.join(", "));
+    eprintln!(
+        "vat_tiny: worst ratio to the default tolerance: {}",
+        report.join(", ")
+    );
     assert_eq!(
-        f32s(&trace.get("normalized_actions").unwrap().data, "normalized_actions"),
+        f32s(
+            &trace.get("normalized_actions").unwrap().data,
+            "normalized_actions"
+        ),
         normalized,
         "the returned actions are the traced head output"
     );
 
     let (_, want_env) = f64s(&dir, "env_actions");
-    for (row, (got, want)) in env.chunks_exact(7).zip(want_env.chunks_exact(7)).enumerate() {
-        assert_eq!(got[6], want[6], "env gripper of row {row} must match exactly");
+    for (row, (got, want)) in env
+        .chunks_exact(7)
+        .zip(want_env.chunks_exact(7))
+        .enumerate()
+    {
+        assert_eq!(
+            got[6], want[6],
+            "env gripper of row {row} must match exactly"
+        );
         assert!(got[6] == 1.0 || got[6] == -1.0);
     }
     let (_, blocks_run) = golden.get_i64("blocks_run").unwrap();
     assert_eq!(blocks_run, vec![0, 1, 2]);
-    assert_eq!(model.config().depth_built, 4, "block 3 is built but does not run");
+    assert_eq!(
+        model.config().depth_built,
+        4,
+        "block 3 is built but does not run"
+    );
 }
 
 #[test]
 fn each_block_alone_matches_from_the_golden_block_input() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let (model, golden_file) = load(&dir);
     let golden = golden_file.weights().unwrap();
     let g = inputs(&dir);
@@ -208,12 +243,17 @@ fn each_block_alone_matches_from_the_golden_block_input() {
         );
         eprintln!("block {i} alone: {ratio:.3} of atol 2e-5");
     }
-    assert!(model.forward_block(runs, &tokens_in, &g.task_ids).is_err(), "block {runs} never runs");
+    assert!(
+        model.forward_block(runs, &tokens_in, &g.task_ids).is_err(),
+        "block {runs} never runs"
+    );
 }
 
 #[test]
 fn the_head_alone_matches_from_the_golden_action_output() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let (model, golden_file) = load(&dir);
     let golden = golden_file.weights().unwrap();
     let (shape, action_output) = golden_f32(&golden, "action_output");
@@ -240,7 +280,9 @@ fn the_head_alone_matches_from_the_golden_action_output() {
 
 #[test]
 fn unnormalisation_alone_matches_from_the_golden_normalized_actions() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let (model, golden_file) = load(&dir);
     let golden = golden_file.weights().unwrap();
     let (_, normalized) = golden_f32(&golden, "normalized_actions");
@@ -254,12 +296,17 @@ fn unnormalisation_alone_matches_from_the_golden_normalized_actions() {
     }
     let env = model.env_actions(&want).unwrap();
     let (_, want_env) = f64s(&dir, "env_actions");
-    assert_eq!(env, want_env, "env actions from the golden un-normalised ones are exact");
+    assert_eq!(
+        env, want_env,
+        "env actions from the golden un-normalised ones are exact"
+    );
 }
 
 #[test]
 fn pixel_values_from_the_uint8_frames_are_bit_exact() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let model = VatModel::load(&dir).unwrap();
     let bytes = std::fs::read(dir.join("inputs.safetensors")).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
@@ -279,9 +326,13 @@ fn pixel_values_from_the_uint8_frames_are_bit_exact() {
 
 #[test]
 fn the_suite_table_resolves_the_golden_task_ids() {
-    let Some(dir) = golden_dir("vat_tiny") else { return };
+    let Some(dir) = golden_dir("vat_tiny") else {
+        return;
+    };
     let model = VatModel::load(&dir).unwrap();
-    let table = model.task_table().expect("eval_config.yaml names libero_spatial");
+    let table = model
+        .task_table()
+        .expect("eval_config.yaml names libero_spatial");
     assert_eq!(table.suite(), "libero_spatial");
     for id in inputs(&dir).task_ids {
         let text = table.instruction(id).unwrap();

@@ -32,7 +32,9 @@ fn meta(dir: &Path) -> serde_json::Value {
 
 #[test]
 fn vat_tiny_writes_the_golden_key_set_shapes_and_config() {
-    let Some(golden) = golden_dir("vat_tiny") else { return };
+    let Some(golden) = golden_dir("vat_tiny") else {
+        return;
+    };
     let out = temp("tiny");
     write_model(Preset::VatTiny, 11, &out).unwrap();
     assert_eq!(
@@ -70,8 +72,13 @@ fn a_written_vat_tiny_folder_loads_runs_and_unnormalises() {
     let actions = model.forward(&[input], None).unwrap();
     assert_eq!(actions.len(), cfg.chunk * cfg.head_out);
     assert!(actions.iter().all(|v| v.is_finite()));
-    assert!(actions.iter().any(|v| v.abs() > 1e-3), "a random model still moves");
-    let env = model.env_actions(&model.unnormalize(&actions).unwrap()).unwrap();
+    assert!(
+        actions.iter().any(|v| v.abs() > 1e-3),
+        "a random model still moves"
+    );
+    let env = model
+        .env_actions(&model.unnormalize(&actions).unwrap())
+        .unwrap();
     for row in env.chunks_exact(cfg.head_out) {
         assert!([-1.0, 0.0, 1.0].contains(&row[cfg.head_out - 1]));
     }
@@ -88,14 +95,25 @@ fn a_written_vat_tiny_folder_loads_runs_and_unnormalises() {
 fn vat_libero_has_the_released_key_set_and_parameter_counts() {
     let cfg = Preset::VatLibero.resolved().unwrap();
     assert_eq!(
-        (cfg.dim, cfg.heads, cfg.mlp_hidden, cfg.depth_built, cfg.depth_run),
+        (
+            cfg.dim,
+            cfg.heads,
+            cfg.mlp_hidden,
+            cfg.depth_built,
+            cfg.depth_run
+        ),
         (1152, 16, 4304, 27, 26)
     );
-    assert_eq!((cfg.cameras, cfg.chunk, cfg.action_dim, cfg.seq_len()), (2, 8, 7, 568));
+    assert_eq!(
+        (cfg.cameras, cfg.chunk, cfg.action_dim, cfg.seq_len()),
+        (2, 8, 7, 568)
+    );
     let (backbone, head) = parameter_count(Preset::VatLibero).unwrap();
     assert_eq!((backbone, head), (1_269_434_288, 11_978_503));
 
-    let Some(golden) = golden_dir("vat_tiny") else { return };
+    let Some(golden) = golden_dir("vat_tiny") else {
+        return;
+    };
     let meta = meta(&golden);
     let real = &meta["real_size_state_dict"];
     let mut want: BTreeMap<String, Vec<usize>> = BTreeMap::new();
@@ -115,7 +133,10 @@ fn vat_libero_has_the_released_key_set_and_parameter_counts() {
             want.insert(k.clone(), as_shape(v));
         }
     }
-    assert_eq!(want.len(), real["vision_backbone_num_keys"].as_u64().unwrap() as usize);
+    assert_eq!(
+        want.len(),
+        real["vision_backbone_num_keys"].as_u64().unwrap() as usize
+    );
     for (k, v) in real["action_head"].as_object().unwrap() {
         want.insert(k.clone(), as_shape(v));
     }

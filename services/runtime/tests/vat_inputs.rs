@@ -20,7 +20,10 @@ fn tiny(name: &str) -> PathBuf {
 fn input_error(result: Result<Vec<f32>, RuntimeError>) -> (String, String) {
     match result {
         Err(RuntimeError::InvalidInput { name, message }) => (name, message),
-        other => panic!("expected an InvalidInput error, got {:?}", other.map(|v| v.len())),
+        other => panic!(
+            "expected an InvalidInput error, got {:?}",
+            other.map(|v| v.len())
+        ),
     }
 }
 
@@ -53,7 +56,10 @@ fn requests_with_the_wrong_cameras_size_values_or_task_are_rejected_by_name() {
         None,
     ));
     assert_eq!(name, "pixel_values");
-    assert!(message.contains("sample 1") && message.contains("1 cameras"), "{message}");
+    assert!(
+        message.contains("sample 1") && message.contains("1 cameras"),
+        "{message}"
+    );
 
     let small = vec![0.1f32; cfg.cameras * 3 * 112 * 112];
     let (name, message) = input_error(model.forward(
@@ -66,7 +72,10 @@ fn requests_with_the_wrong_cameras_size_values_or_task_are_rejected_by_name() {
         None,
     ));
     assert_eq!(name, "pixel_values");
-    assert!(message.contains("112×112") && message.contains("224×224"), "{message}");
+    assert!(
+        message.contains("112×112") && message.contains("224×224"),
+        "{message}"
+    );
 
     let (name, message) = input_error(model.forward(
         &[VatInput {
@@ -92,7 +101,10 @@ fn requests_with_the_wrong_cameras_size_values_or_task_are_rejected_by_name() {
         None,
     ));
     assert_eq!(name, "task_id");
-    assert!(message.contains("30") && message.contains("0..30"), "{message}");
+    assert!(
+        message.contains("30") && message.contains("0..30"),
+        "{message}"
+    );
 
     let (name, _) = input_error(model.forward(&[], None));
     assert_eq!(name, "batch");
@@ -133,7 +145,9 @@ fn rewrite(dir: &Path, edit: impl FnOnce(&mut Vec<NamedTensor>)) {
 fn checkpoints_load_strictly_unused_keys_included() {
     // A dropped block's tensor missing is an error, although the forward never reads it.
     let dir = tiny("missing");
-    rewrite(&dir, |t| t.retain(|x| x.name != "blocks.3.mlp_act.fc2.bias"));
+    rewrite(&dir, |t| {
+        t.retain(|x| x.name != "blocks.3.mlp_act.fc2.bias")
+    });
     match VatModel::load(&dir) {
         Err(RuntimeError::MissingTensor { key }) => assert_eq!(key, "blocks.3.mlp_act.fc2.bias"),
         other => panic!("expected a missing tensor, got {:?}", other.map(|_| ())),
@@ -142,13 +156,20 @@ fn checkpoints_load_strictly_unused_keys_included() {
 
     let dir = tiny("extra");
     rewrite(&dir, |t| {
-        t.push(NamedTensor::f32("blocks.4.norm1_act.weight", vec![48], vec![1.0; 48]))
+        t.push(NamedTensor::f32(
+            "blocks.4.norm1_act.weight",
+            vec![48],
+            vec![1.0; 48],
+        ))
     });
     match VatModel::load(&dir) {
         Err(RuntimeError::Config { message, .. }) => {
             assert!(message.contains("blocks.4.norm1_act.weight"), "{message}")
         }
-        other => panic!("expected an unexpected-key error, got {:?}", other.map(|_| ())),
+        other => panic!(
+            "expected an unexpected-key error, got {:?}",
+            other.map(|_| ())
+        ),
     }
     std::fs::remove_dir_all(&dir).ok();
 
@@ -159,7 +180,11 @@ fn checkpoints_load_strictly_unused_keys_included() {
         }
     });
     match VatModel::load(&dir) {
-        Err(RuntimeError::ShapeMismatch { key, expected, actual }) => {
+        Err(RuntimeError::ShapeMismatch {
+            key,
+            expected,
+            actual,
+        }) => {
             assert_eq!(key, "task_embedding.weight");
             assert_eq!((expected, actual), (vec![30, 48], vec![10, 48]));
         }
@@ -173,16 +198,27 @@ fn config_and_statistics_problems_name_the_field() {
     let dir = tiny("cfg");
     let path = dir.join("config.json");
     let text = std::fs::read_to_string(&path).unwrap();
-    std::fs::write(&path, text.replace("\"num_cameras\": 2", "\"num_cameras\": 4")).unwrap();
+    std::fs::write(
+        &path,
+        text.replace("\"num_cameras\": 2", "\"num_cameras\": 4"),
+    )
+    .unwrap();
     match VatModel::load(&dir) {
         Err(RuntimeError::Config { field, .. }) => assert_eq!(field, "model.num_cameras"),
         other => panic!("expected a config error, got {:?}", other.map(|_| ())),
     }
     std::fs::write(&path, &text).unwrap();
-    std::fs::write(&path, text.replace("\"end_lastlayer\": 2", "\"end_lastlayer\": 3")).unwrap();
+    std::fs::write(
+        &path,
+        text.replace("\"end_lastlayer\": 2", "\"end_lastlayer\": 3"),
+    )
+    .unwrap();
     match VatModel::load(&dir) {
         Err(RuntimeError::Config { field, .. }) => {
-            assert!(field.starts_with("model.depth_run") || field.contains("end_lastlayer"), "{field}")
+            assert!(
+                field.starts_with("model.depth_run") || field.contains("end_lastlayer"),
+                "{field}"
+            )
         }
         other => panic!("expected a config error, got {:?}", other.map(|_| ())),
     }
@@ -190,13 +226,20 @@ fn config_and_statistics_problems_name_the_field() {
 
     let stats = dir.join("dataset_statistics.json");
     let s = std::fs::read_to_string(&stats).unwrap();
-    std::fs::write(&stats, s.replace("libero_spatial_no_noops", "libero_goal_no_noops")).unwrap();
+    std::fs::write(
+        &stats,
+        s.replace("libero_spatial_no_noops", "libero_goal_no_noops"),
+    )
+    .unwrap();
     match VatModel::load(&dir) {
         Err(RuntimeError::Config { field, message }) => {
             assert_eq!(field, "unnorm_key");
             assert!(message.contains("libero_spatial_no_noops"), "{message}");
         }
-        other => panic!("expected a statistics key error, got {:?}", other.map(|_| ())),
+        other => panic!(
+            "expected a statistics key error, got {:?}",
+            other.map(|_| ())
+        ),
     }
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -417,11 +417,27 @@ impl VatConfig {
         }
         let depth_run = m.depth_built - m.end_lastlayer + 1;
         agree(&f("depth_run"), m.depth_run, depth_run)?;
-        agree(&f("output_block_index"), m.output_block_index, depth_run - 1)?;
+        agree(
+            &f("output_block_index"),
+            m.output_block_index,
+            depth_run - 1,
+        )?;
         if let Some(o) = &m.constructor_size_override {
-            agree(&f("constructor_size_override.embed_dim"), Some(o.embed_dim), m.embed_dim)?;
-            agree(&f("constructor_size_override.depth"), Some(o.depth), m.depth_built)?;
-            agree(&f("constructor_size_override.num_heads"), Some(o.num_heads), m.num_heads)?;
+            agree(
+                &f("constructor_size_override.embed_dim"),
+                Some(o.embed_dim),
+                m.embed_dim,
+            )?;
+            agree(
+                &f("constructor_size_override.depth"),
+                Some(o.depth),
+                m.depth_built,
+            )?;
+            agree(
+                &f("constructor_size_override.num_heads"),
+                Some(o.num_heads),
+                m.num_heads,
+            )?;
             if o.mlp_ratio != m.mlp_ratio {
                 return Err(RuntimeError::config(
                     f("constructor_size_override.mlp_ratio"),
@@ -432,7 +448,10 @@ impl VatConfig {
         if m.img_size % m.patch_size != 0 {
             return Err(RuntimeError::config(
                 f("patch_size"),
-                format!("patch {} does not divide image size {}", m.patch_size, m.img_size),
+                format!(
+                    "patch {} does not divide image size {}",
+                    m.patch_size, m.img_size
+                ),
             ));
         }
         let patches = (m.img_size / m.patch_size).pow(2);
@@ -459,10 +478,22 @@ impl VatConfig {
         for (name, bad, why) in [
             ("qkv_bias", !m.qkv_bias, "must be true"),
             ("class_token", m.class_token, "a CLS token is not supported"),
-            ("reg_tokens", m.reg_tokens != 0, "register tokens are not supported"),
+            (
+                "reg_tokens",
+                m.reg_tokens != 0,
+                "register tokens are not supported",
+            ),
             ("pre_norm", m.pre_norm, "a pre-norm is not supported"),
-            ("use_proprio", m.use_proprio, "the proprio token is not supported"),
-            ("use_diffusion", m.use_diffusion, "the diffusion head is not supported"),
+            (
+                "use_proprio",
+                m.use_proprio,
+                "the proprio token is not supported",
+            ),
+            (
+                "use_diffusion",
+                m.use_diffusion,
+                "the diffusion head is not supported",
+            ),
             (
                 "taskembedding_add",
                 m.taskembedding_add,
@@ -587,7 +618,11 @@ fn resolve_transform(t: Option<&RawImageTransform>) -> Result<([f32; 3], [f32; 3
     };
     let three = |name: &str, v: &[f64], positive: bool| -> Result<[f32; 3]> {
         match v {
-            [a, b, c] if [a, b, c].iter().all(|x| x.is_finite() && (!positive || **x > 0.0)) => {
+            [a, b, c]
+                if [a, b, c]
+                    .iter()
+                    .all(|x| x.is_finite() && (!positive || **x > 0.0)) =>
+            {
                 Ok([*a as f32, *b as f32, *c as f32])
             }
             other => Err(RuntimeError::config(
@@ -631,7 +666,11 @@ fn check_eval(e: &RawEvalConfig, m: &RawVatModel) -> Result<()> {
         } else {
             1
         };
-        agree(&f("use_wrist_image / only_use_wrist (cameras)"), Some(cams), m.num_cameras)?;
+        agree(
+            &f("use_wrist_image / only_use_wrist (cameras)"),
+            Some(cams),
+            m.num_cameras,
+        )?;
     }
     Ok(())
 }
@@ -712,7 +751,9 @@ mod tests {
         let mut raw = tiny();
         raw.model.depth_run = Some(4);
         let err = VatConfig::resolve(&raw, None).unwrap_err();
-        assert!(matches!(err, RuntimeError::Config { ref field, .. } if field == "model.depth_run"));
+        assert!(
+            matches!(err, RuntimeError::Config { ref field, .. } if field == "model.depth_run")
+        );
         let mut raw = tiny();
         raw.model.taskembedding_add = true;
         let err = VatConfig::resolve(&raw, None).unwrap_err();
@@ -722,7 +763,9 @@ mod tests {
         let mut raw = tiny();
         raw.model.num_cameras = 4;
         let err = VatConfig::resolve(&raw, None).unwrap_err();
-        assert!(matches!(err, RuntimeError::Config { ref field, .. } if field == "model.num_cameras"));
+        assert!(
+            matches!(err, RuntimeError::Config { ref field, .. } if field == "model.num_cameras")
+        );
         let eval = RawEvalConfig {
             end_lastlayer: Some(1),
             ..Default::default()

@@ -59,7 +59,11 @@ impl L1RegressionHead {
         let rows = x.len() / width.max(1);
         let chunk = rows / batch.max(1);
         record(&mut trace, |t| {
-            t.set("head_input_rearranged", vec![batch, chunk, width], x.to_vec())
+            t.set(
+                "head_input_rearranged",
+                vec![batch, chunk, width],
+                x.to_vec(),
+            )
         });
         let normed = self.layer_norm1.forward(x);
         record(&mut trace, |t| {
@@ -68,7 +72,11 @@ impl L1RegressionHead {
         let mut h = self.fc1.forward(&normed, rows);
         relu(&mut h);
         record(&mut trace, |t| {
-            t.set("head_fc1_relu_out", vec![batch, chunk, self.hidden], h.clone())
+            t.set(
+                "head_fc1_relu_out",
+                vec![batch, chunk, self.hidden],
+                h.clone(),
+            )
         });
         for (norm, linear) in &self.resblocks {
             let mut r = linear.forward(&norm.forward(&h), rows);
@@ -82,11 +90,19 @@ impl L1RegressionHead {
         }
         let normed = self.layer_norm2.forward(&h);
         record(&mut trace, |t| {
-            t.set("head_ln2_out", vec![batch, chunk, self.hidden], normed.clone())
+            t.set(
+                "head_ln2_out",
+                vec![batch, chunk, self.hidden],
+                normed.clone(),
+            )
         });
         let y = self.fc2.forward(&normed, rows);
         record(&mut trace, |t| {
-            t.set("normalized_actions", vec![batch, chunk, self.out], y.clone())
+            t.set(
+                "normalized_actions",
+                vec![batch, chunk, self.out],
+                y.clone(),
+            )
         });
         y
     }

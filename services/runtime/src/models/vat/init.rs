@@ -27,8 +27,8 @@ use rayon::prelude::*;
 use safetensors::tensor::{Dtype, View};
 
 use super::config::{
-    RawEvalConfig, RawFilm, RawImageTransform, RawVatFile, RawVatModel, VatConfig,
-    IMAGENET_MEAN, IMAGENET_STD,
+    RawEvalConfig, RawFilm, RawImageTransform, RawVatFile, RawVatModel, VatConfig, IMAGENET_MEAN,
+    IMAGENET_STD,
 };
 use super::stats::{RawActionStats, RawDatasetStats, RawProprioStats, RawStatisticsFile};
 use super::{statistics_path, weights_path, HEAD_PREFIX};
@@ -194,7 +194,11 @@ impl Specs {
 
     fn linear(&mut self, prefix: &str, inp: usize, out: usize, gain: f32) {
         let std = gain / (inp.max(1) as f32).sqrt();
-        self.push(format!("{prefix}.weight"), vec![out, inp], Init::Normal(std));
+        self.push(
+            format!("{prefix}.weight"),
+            vec![out, inp],
+            Init::Normal(std),
+        );
         self.push(format!("{prefix}.bias"), vec![out], Init::Small);
     }
 
@@ -209,7 +213,11 @@ fn specs(cfg: &VatConfig) -> Vec<Spec> {
     let (d, h) = (cfg.dim, cfg.mlp_hidden);
     let mut s = Specs::default();
     s.push("pos_embed".into(), vec![1, cfg.patches(), d], Init::Small);
-    s.push("action_token".into(), vec![1, cfg.action_tokens(), d], Init::Small);
+    s.push(
+        "action_token".into(),
+        vec![1, cfg.action_tokens(), d],
+        Init::Small,
+    );
     let fan_in = 3 * cfg.patch * cfg.patch;
     s.push(
         "patch_embed.proj.weight".into(),
@@ -252,7 +260,11 @@ fn specs(cfg: &VatConfig) -> Vec<Spec> {
         vec![cfg.action_dim, d],
         Init::Small,
     );
-    s.push("task_embedding.weight".into(), vec![cfg.num_tasks, d], Init::Normal(1.0));
+    s.push(
+        "task_embedding.weight".into(),
+        vec![cfg.num_tasks, d],
+        Init::Normal(1.0),
+    );
     s.norm("norm_non_act", d);
     s.norm("norm_act", d);
     let m = HEAD_PREFIX;
@@ -373,7 +385,7 @@ fn statistics(key: &str) -> RawStatisticsFile {
         mean: vec![-0.02, 0.11, 1.06, 3.0, -0.02, -0.12, 0.028, -0.028],
         std: vec![0.10, 0.15, 0.074, 0.13, 0.45, 0.33, 0.014, 0.014],
         max: vec![0.17, 0.35, 1.28, 3.27, 2.65, 1.12, 0.043, 0.001],
-        min: vec![-0.48, -0.33, 0.91, -3.14, -1.58, -1.62, -0.001, -0.042],
+        min: vec![-0.48, -0.33, 0.91, -3.13, -1.58, -1.62, -0.001, -0.042],
         q01: vec![-0.35, -0.26, 0.92, 2.25, -1.41, -1.12, 0.001, -0.040],
         q99: vec![0.13, 0.32, 1.23, 3.23, 1.85, 0.65, 0.041, -0.001],
     };
@@ -412,8 +424,14 @@ pub fn write_model_with(
     std::fs::create_dir_all(out).map_err(|e| write_err(out, e.to_string()))?;
     let key = cfg.unnorm_key.clone().unwrap_or_else(|| "dataset".into());
     let texts = [
-        (out.join("config.json"), serde_json::to_string_pretty(&file).map_err(|e| e.to_string())),
-        (out.join("eval_config.yaml"), serde_yaml::to_string(&eval).map_err(|e| e.to_string())),
+        (
+            out.join("config.json"),
+            serde_json::to_string_pretty(&file).map_err(|e| e.to_string()),
+        ),
+        (
+            out.join("eval_config.yaml"),
+            serde_yaml::to_string(&eval).map_err(|e| e.to_string()),
+        ),
         (
             statistics_path(out),
             serde_json::to_string_pretty(&statistics(&key)).map_err(|e| e.to_string()),
@@ -442,7 +460,8 @@ pub fn write_model_with(
     let path = weights_path(out);
     let tmp = path.with_extension("safetensors.partial");
     let views = lazy.iter().map(|t| (t.spec.name.clone(), t));
-    safetensors::serialize_to_file(views, None, &tmp).map_err(|e| write_err(&tmp, e.to_string()))?;
+    safetensors::serialize_to_file(views, None, &tmp)
+        .map_err(|e| write_err(&tmp, e.to_string()))?;
     std::fs::rename(&tmp, &path).map_err(|e| write_err(&path, e.to_string()))
 }
 
@@ -458,7 +477,10 @@ mod tests {
             (1_269_434_288, 11_978_503)
         );
         let cfg = Preset::VatLibero.resolved().unwrap();
-        assert_eq!((cfg.depth_built, cfg.depth_run, cfg.mlp_hidden), (27, 26, 4304));
+        assert_eq!(
+            (cfg.depth_built, cfg.depth_run, cfg.mlp_hidden),
+            (27, 26, 4304)
+        );
         assert_eq!(state_dict_shapes(&cfg).len(), 834 + 16);
     }
 }

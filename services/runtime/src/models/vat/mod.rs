@@ -15,7 +15,7 @@
 //! action chunk.
 //!
 //! - [`config`]: `config.json` / `eval_config.yaml` → [`VatConfig`] (spec §1, §12).
-//! - `block`: one block, both streams and FiLM (spec §5).
+//! - `block`: one block, both streams and FiLM (spec §5); `attend`: its packed attention.
 //! - [`head`]: the L1 MLP-ResNet head (spec §6).
 //! - [`stats`]: BOUNDS_Q99 un-normalisation and the LIBERO gripper mapping (spec §9).
 //! - [`tasks`]: the instruction → task id tables (spec §2).
@@ -31,6 +31,7 @@
 //! sample and the cross-attention one per sample, and every product is row-independent, so a
 //! sample's result is bitwise the same whatever it is batched with.
 
+mod attend;
 mod block;
 pub mod config;
 pub mod head;
@@ -238,7 +239,9 @@ impl VatModel {
             None => Err(RuntimeError::input(
                 "instruction",
                 match &self.cfg.task_suite {
-                    Some(s) => format!("suite `{s}` has no built-in instruction table; send a task id"),
+                    Some(s) => {
+                        format!("suite `{s}` has no built-in instruction table; send a task id")
+                    }
                     None => "the model folder names no task suite; send a task id".to_owned(),
                 },
             )),
@@ -247,7 +250,13 @@ impl VatModel {
 
     /// RGB frames `[cameras, h, w, 3]` u8 → `[cameras, 3, h, w]` f32 as torchvision's
     /// ToTensor + Normalize computes them: `((x / 255) − mean) / std`, each op in f32.
-    pub fn pixels_from_rgb8(&self, rgb: &[u8], cameras: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+    pub fn pixels_from_rgb8(
+        &self,
+        rgb: &[u8],
+        cameras: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<Vec<f32>> {
         let side = self.cfg.img_size;
         if h != side || w != side {
             return Err(RuntimeError::input(
@@ -371,13 +380,23 @@ impl VatModel {
         let task_ids: Vec<u32> = batch.iter().map(|x| x.task_id).collect();
         let task_emb = self.task_rows(&task_ids);
         record(&mut trace, |t| {
-            t.set("action_pos_embed", vec![1, na, d], self.action_pos_embed.clone());
+            t.set(
+                "action_pos_embed",
+                vec![1, na, d],
+                self.action_pos_embed.clone(),
+            );
             t.set("task_embedding", vec![b, 1, d], task_emb.clone());
             t.set("tokens_in", vec![b, na + nv, d], join(&act, &vis, b));
         });
         let mut streams = Streams { batch: b, act, vis };
         for block in &self.blocks {
-            block.forward(&mut streams, &task_ids, &task_emb, cfg, trace.as_deref_mut());
+            block.forward(
+                &mut streams,
+                &task_ids,
+                &task_emb,
+                cfg,
+                trace.as_deref_mut(),
+            );
         }
         record(&mut trace, |t| {
             t.set_i64(
@@ -393,12 +412,20 @@ impl VatModel {
 
     /// Runs block `index` alone on full sequences `[B, A + C·P, D]` (action tokens first) with
     /// one task id per sample; returns the block's output in the same layout.
-    pub fn forward_block(&self, index: usize, tokens: &[f32], task_ids: &[u32]) -> Result<Vec<f32>> {
+    pub fn forward_block(
+        &self,
+        index: usize,
+        tokens: &[f32],
+        task_ids: &[u32],
+    ) -> Result<Vec<f32>> {
         let cfg = &self.cfg;
         let Some(block) = self.blocks.get(index) else {
             return Err(RuntimeError::input(
                 "block",
-                format!("block {index} does not run; blocks 0..{} do", self.blocks.len()),
+                format!(
+                    "block {index} does not run; blocks 0..{} do",
+                    self.blocks.len()
+                ),
             ));
         };
         let b = task_ids.len();
@@ -432,12 +459,20 @@ impl VatModel {
     }
 
     /// Runs the head alone on the last block's action tokens `[B, A, D]`; returns `[B, chunk, out]`.
-    pub fn forward_head(&self, action_tokens: &[f32], batch: usize, trace: Option<&mut Trace>) -> Result<Vec<f32>> {
+    pub fn forward_head(
+        &self,
+        action_tokens: &[f32],
+        batch: usize,
+        trace: Option<&mut Trace>,
+    ) -> Result<Vec<f32>> {
         let want = batch * self.cfg.action_tokens() * self.cfg.dim;
         if batch == 0 || action_tokens.len() != want {
             return Err(RuntimeError::input(
                 "action_output",
-                format!("expected {want} values for batch {batch}, got {}", action_tokens.len()),
+                format!(
+                    "expected {want} values for batch {batch}, got {}",
+                    action_tokens.len()
+                ),
             ));
         }
         Ok(self.head.forward(action_tokens, batch, trace))

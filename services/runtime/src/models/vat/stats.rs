@@ -138,7 +138,11 @@ impl ActionStatistics {
         };
         let a = &entry.action;
         let mask = a.mask.clone().unwrap_or_else(|| vec![true; a.q01.len()]);
-        for (name, len) in [("q01", a.q01.len()), ("q99", a.q99.len()), ("mask", mask.len())] {
+        for (name, len) in [
+            ("q01", a.q01.len()),
+            ("q99", a.q99.len()),
+            ("mask", mask.len()),
+        ] {
             if len != action_dim {
                 return Err(RuntimeError::config(
                     format!("{key}.action.{name} (dataset_statistics.json)"),
@@ -194,10 +198,7 @@ pub fn env_actions(unnormalized: &[f64], action_dim: usize) -> Result<Vec<f64>> 
     if action_dim == 0 || unnormalized.len() % action_dim != 0 {
         return Err(RuntimeError::input(
             "actions_unnormalized",
-            format!(
-                "{} values are not rows of {action_dim}",
-                unnormalized.len()
-            ),
+            format!("{} values are not rows of {action_dim}", unnormalized.len()),
         ));
     }
     let mut out = unnormalized.to_vec();
@@ -238,7 +239,11 @@ mod tests {
         let y = stats().unnormalize(&[-1.0, 0.25, 1.0, 0.75]).unwrap();
         assert!((y[0] + 1.0).abs() < 1e-12);
         assert_eq!(y[1], 0.25);
-        assert!((y[2] - (1.0 + 2e-8)).abs() < 1e-15, "no clip, +1e-8 kept: {}", y[2]);
+        assert!(
+            (y[2] - (1.0 + 1e-8)).abs() < 1e-15,
+            "no clip, +1e-8 kept: {}",
+            y[2]
+        );
         assert_eq!(y[3], 0.75);
         assert!(stats().unnormalize(&[0.0; 3]).is_err());
     }
@@ -269,7 +274,10 @@ mod tests {
                 num_trajectories: None,
             },
         );
-        assert_eq!(ActionStatistics::resolve(&file, None, 7).unwrap().mask, vec![true; 7]);
+        assert_eq!(
+            ActionStatistics::resolve(&file, None, 7).unwrap().mask,
+            vec![true; 7]
+        );
         assert!(matches!(
             ActionStatistics::resolve(&file, Some("b"), 7),
             Err(RuntimeError::Config { ref field, .. }) if field == "unnorm_key"

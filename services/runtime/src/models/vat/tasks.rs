@@ -80,7 +80,12 @@ impl TaskTable {
             "libero_object" => OBJECT.to_vec(),
             "libero_goal" => GOAL.to_vec(),
             "libero_10" => LIBERO_10.to_vec(),
-            "libero_3tasks" => SPATIAL.iter().chain(&OBJECT).chain(&GOAL).copied().collect(),
+            "libero_3tasks" => SPATIAL
+                .iter()
+                .chain(&OBJECT)
+                .chain(&GOAL)
+                .copied()
+                .collect(),
             _ => return None,
         };
         Some(TaskTable {
@@ -148,7 +153,9 @@ mod tests {
         assert_eq!(combined.len(), 30);
         assert_eq!(combined.lookup("turn on the stove").unwrap(), 29);
         assert_eq!(
-            combined.lookup("pick up the milk and place it in the basket").unwrap(),
+            combined
+                .lookup("pick up the milk and place it in the basket")
+                .unwrap(),
             17
         );
         assert!(TaskTable::for_suite("robotwin").is_none());
@@ -157,7 +164,11 @@ mod tests {
     #[test]
     fn near_misses_are_rejected() {
         let goal = TaskTable::for_suite("libero_goal").unwrap();
-        for bad in ["Turn on the stove", "turn on the stove.", " turn on the stove"] {
+        for bad in [
+            "Turn on the stove",
+            "turn on the stove.",
+            " turn on the stove",
+        ] {
             assert!(matches!(
                 goal.lookup(bad),
                 Err(RuntimeError::InvalidInput { ref name, .. }) if name == "instruction"
