@@ -4,13 +4,17 @@
 //! - GELU, exact form (VAT): `0.5·x·(1 + erf(x/√2))`.
 //! - SiLU: `x·σ(x)`; SwiGLU combines it as `silu(gate) ⊙ value`, where the gate is the **first**
 //!   half of the fused `w12` output (vla_foundry's chunk order).
+//!
+//! Transcendentals come from `libm` (pure Rust) rather than the system's `expf`/`tanhf`: right
+//! after faer's AVX-512 products, glibc's SSE-encoded routines pay a state-transition penalty
+//! that made them about 100× slower here, and attention and GELU sit between products.
 
 /// GELU with the tanh approximation, in place.
 pub fn gelu_tanh(x: &mut [f32]) {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
     for v in x {
         let u = *v;
-        *v = 0.5 * u * (1.0 + (SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)).tanh());
+        *v = 0.5 * u * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)));
     }
 }
 
@@ -24,7 +28,7 @@ pub fn gelu_erf(x: &mut [f32]) {
 
 /// `x · sigmoid(x)`.
 pub fn silu(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
+    x / (1.0 + libm::expf(-x))
 }
 
 /// SwiGLU on a fused `[rows, 2·hidden]` matrix: returns `[rows, hidden]` with

@@ -11,7 +11,8 @@
 //! layer needs on the serving path.
 //!
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
-//! projection output is read in place. Each (segment, head) pair runs as one rayon task; the
+//! projection output is read in place. The softmax uses `libm::expf` for the reason given in
+//! [`activation`](super::activation). Each (segment, head) pair runs as one rayon task; the
 //! score matrix of one pair is the only thing materialised.
 
 use rayon::prelude::*;
@@ -146,7 +147,7 @@ fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
     let max = live.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f64;
     for x in live.iter_mut() {
-        *x = (*x - max).exp();
+        *x = libm::expf(*x - max);
         sum += *x as f64;
     }
     let inv = (1.0 / sum) as f32;

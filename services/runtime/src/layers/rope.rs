@@ -57,8 +57,8 @@ impl Rope {
         for (r, &pos) in positions.iter().enumerate() {
             for j in 0..half {
                 let theta = pos as f32 * self.inv_freq[j];
-                cos[j] = theta.cos();
-                sin[j] = theta.sin();
+                cos[j] = libm::cosf(theta);
+                sin[j] = libm::sinf(theta);
             }
             let row = &mut x[r * stride..(r + 1) * stride];
             for h in 0..heads {
