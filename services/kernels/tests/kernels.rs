@@ -189,6 +189,20 @@ fn kernels_agree_with_each_other_on_a_model_shape() {
             );
         }
     }
+    // Re-tagging a packed weight for another kernel gives exactly what packing for it gives.
+    for (&kind, fresh) in kinds.iter().zip(&results) {
+        let retagged = PackedWeight::from_f32(&w, n, k, KernelKind::Portable)
+            .unwrap()
+            .with_kind(kind)
+            .unwrap();
+        assert_eq!(retagged.kind(), kind);
+        let mut out = vec![0.0; m * n];
+        matmul_bf16(&a, m, &retagged, &mut out, false).unwrap();
+        assert_eq!(
+            &out, fresh,
+            "{kind}: re-tagged weight differs from one packed for it"
+        );
+    }
     println!("kernels compared: {}", ran(&kinds));
 }
 
