@@ -1,1 +1,58 @@
-fn main() {}
+//! `vla-mesh`: serve Vision-Language-Action policies to a fleet over a Zenoh service mesh.
+//!
+//! The binary is thin: it parses flags (clap derive, a doc comment on every flag), builds
+//! validated configs, and calls into the crates that do the work: `vla-runtime` (model math),
+//! `vla-checkpoint` (importing `.pt` files), `vla-worker` (stage services), `vla-router` (the
+//! fleet's entry point). anyhow lives here only, to print an error's cause chain; exit codes are
+//! 0 (success), 1 (the job ran and failed, e.g. a simulated fleet saw errors) and 2 (bad
+//! arguments or input).
+
+mod commands;
+mod mesh_args;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Serve Vision-Language-Action robot policies to whole fleets over a Zenoh service mesh.
+#[derive(Parser)]
+#[command(name = "vla-mesh", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Convert a vla_foundry checkpoint (.pt) into model.safetensors.
+    Convert(commands::convert::Args),
+    /// Write a randomly initialised model folder in vla_foundry's layout.
+    InitModel(commands::init_model::Args),
+    /// Run one forward pass in-process from a safetensors file of inputs.
+    Infer(commands::infer::Args),
+    /// Benchmark the model's stages against a plain faer GEMM of the same shapes.
+    Bench(commands::bench::Args),
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Convert(args) => commands::convert::run(args),
+        Command::InitModel(args) => commands::init_model::run(args),
+        Command::Infer(args) => commands::infer::run(args),
+        Command::Bench(args) => commands::bench::run(args),
+    };
+    match result {
+        Ok(code) => code,
+        Err(error) => {
+            eprintln!("error: {error:#}");
+            ExitCode::from(2)
+        }
+    }
+}
