@@ -8,6 +8,7 @@
 //! arguments or input).
 
 mod commands;
+mod fleet;
 mod mesh_args;
 
 use std::process::ExitCode;
@@ -32,12 +33,19 @@ enum Command {
     Infer(commands::infer::Args),
     /// Benchmark the model's stages against a plain faer GEMM of the same shapes.
     Bench(commands::bench::Args),
+    /// Run one mesh process: a stage worker or the router.
+    Serve(commands::serve::Args),
+    /// Run the embedded default mesh (router + one worker per stage) on a built-in tiny model.
+    Up(commands::up::Args),
+    /// Drive a router with a simulated fleet of robots and report latency, batching and errors.
+    Robots(commands::robots::Args),
 }
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -47,6 +55,9 @@ fn main() -> ExitCode {
         Command::InitModel(args) => commands::init_model::run(args),
         Command::Infer(args) => commands::infer::run(args),
         Command::Bench(args) => commands::bench::run(args),
+        Command::Serve(args) => commands::serve::run(args),
+        Command::Up(args) => commands::up::run(args),
+        Command::Robots(args) => commands::robots::run(args),
     };
     match result {
         Ok(code) => code,

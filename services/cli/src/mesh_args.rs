@@ -1,1 +1,138 @@
-//! placeholder
+//! Zenoh session flags shared by every networked subcommand, and the session they open.
+//!
+//! Defaults keep a mesh on one machine and off the network: every process listens on
+//! `tcp/127.0.0.1:0` unless told otherwise, the router listens on `tcp/127.0.0.1:7447`, and
+//! processes with nothing to connect to connect there. Multicast scouting is always off, also
+//! when a config file turns it on: a mesh is built from explicit endpoints (workers' hosts run
+//! zenohd routers; robots connect as clients).
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, Context, Result};
+
+/// Where the router listens when nothing else is said, and where others connect by default.
+pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// Zenoh connection flags.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct MeshArgs {
+    /// Fleet name: the first segment of every key expression, so fleets can share a network.
+    #[arg(long, default_value = "default")]
+    pub fleet: String,
+    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/10.0.0.5:7447.
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7448.
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Zenoh mode: peer, client or router.
+    #[arg(long, default_value = "peer")]
+    pub mode: String,
+    /// A zenoh JSON5 configuration file; the flags above override it.
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+}
+
+/// What a process does when its flags name no endpoints.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    /// Listen on the well-known router endpoint; connect nowhere.
+    Hub,
+    /// Listen on an ephemeral loopback port; connect to the well-known router endpoint.
+    Member,
+    /// Connect to the well-known router endpoint as a client.
+    Client,
+}
+
+impl MeshArgs {
+    /// The zenoh configuration these flags describe for a process of `role`.
+    pub fn zenoh_config(&self, role: Role) -> Result<zenoh::Config> {
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| anyhow!("{e}"))
+                .with_context(|| format!("reading zenoh config {}", path.display()))?,
+            None => zenoh::Config::default(),
+        };
+        let set = |config: &mut zenoh::Config, key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| anyhow!("zenoh config {key} = {value}: {e}"))
+        };
+        let mode = if role == Role::Client && self.mode == "peer" {
+            "client"
+        } else {
+            self.mode.as_str()
+        };
+        if !["peer", "client", "router"].contains(&mode) {
+            return Err(anyhow!(
+                "--mode must be peer, client or router, got `{mode}`"
+            ));
+        }
+        set(&mut config, "mode", format!("{mode:?}"))?;
+        set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        let listen = self.listen_endpoints(role)?;
+        let connect = match (self.connect.is_empty(), role) {
+            (false, _) => self.connect.clone(),
+            (true, Role::Hub) => vec![],
+            (true, _) => vec![DEFAULT_ROUTER_ENDPOINT.to_owned()],
+        };
+        if mode != "client" && (self.zenoh_config.is_none() || !self.listen.is_empty()) {
+            set(
+                &mut config,
+                "listen/endpoints",
+                serde_json::to_string(&listen)?,
+            )?;
+        }
+        if self.zenoh_config.is_none() || !self.connect.is_empty() {
+            set(
+                &mut config,
+                "connect/endpoints",
+                serde_json::to_string(&connect)?,
+            )?;
+        }
+        Ok(config)
+    }
+
+    /// The endpoints a process of `role` listens on, with any `tcp/HOST:0` made concrete by
+    /// picking a free port, so the process can tell others where to connect.
+    pub fn listen_endpoints(&self, role: Role) -> Result<Vec<String>> {
+        let listen = match (self.listen.is_empty(), role) {
+            (false, _) => self.listen.clone(),
+            (true, Role::Hub) => vec![DEFAULT_ROUTER_ENDPOINT.to_owned()],
+            (true, Role::Member) => vec!["tcp/127.0.0.1:0".to_owned()],
+            (true, Role::Client) => vec![],
+        };
+        listen.into_iter().map(|e| concrete(&e)).collect()
+    }
+
+    /// These flags with the listen endpoints fixed to `listen`.
+    pub fn listening_on(&self, listen: Vec<String>) -> MeshArgs {
+        MeshArgs {
+            listen,
+            ..self.clone()
+        }
+    }
+
+    /// Opens a session for a process of `role`.
+    pub async fn open(&self, role: Role) -> Result<zenoh::Session> {
+        let config = self.zenoh_config(role)?;
+        zenoh::open(config)
+            .await
+            .map_err(|e| anyhow!("opening the zenoh session: {e}"))
+    }
+}
+
+/// `tcp/HOST:0` → `tcp/HOST:PORT` with a port that was free a moment ago; other endpoints as
+/// they are.
+fn concrete(endpoint: &str) -> Result<String> {
+    let Some(address) = endpoint.strip_prefix("tcp/") else {
+        return Ok(endpoint.to_owned());
+    };
+    let Some(host) = address.strip_suffix(":0") else {
+        return Ok(endpoint.to_owned());
+    };
+    let probe = std::net::TcpListener::bind((host.trim_matches(['[', ']']), 0))
+        .with_context(|| format!("finding a free port on {host}"))?;
+    let port = probe.local_addr()?.port();
+    Ok(format!("tcp/{host}:{port}"))
+}

@@ -17,7 +17,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use faer::{Accum, Mat, Par};
 use vla_runtime::models::foundry_vla::init::demo_prompt;
-use vla_runtime::models::foundry_vla::{FlowInput, FoundryVla, FoundryVlaConfig, ImageBatch, PromptInput};
+use vla_runtime::models::foundry_vla::{
+    FlowInput, FoundryVla, FoundryVlaConfig, ImageBatch, PromptInput,
+};
 use vla_runtime::noise::gaussian_noise;
 
 /// Arguments of `vla-mesh bench`.
@@ -53,7 +55,10 @@ impl Work {
     }
 
     fn gemm_flops(&self) -> f64 {
-        self.gemms.iter().map(|&(m, k, n, t)| 2.0 * (m * k * n * t) as f64).sum()
+        self.gemms
+            .iter()
+            .map(|&(m, k, n, t)| 2.0 * (m * k * n * t) as f64)
+            .sum()
     }
 
     fn flops(&self) -> f64 {
@@ -71,7 +76,12 @@ fn vision_work(cfg: &FoundryVlaConfig, images: usize) -> Work {
     w.gemm(rows, d, d, v.layers);
     w.gemm(rows, d, v.mlp_dim, v.layers);
     w.gemm(rows, v.mlp_dim, d, v.layers);
-    w.gemm(images * v.tokens_per_image(), d * v.shuffle * v.shuffle, cfg.llm.dim, 1);
+    w.gemm(
+        images * v.tokens_per_image(),
+        d * v.shuffle * v.shuffle,
+        cfg.llm.dim,
+        1,
+    );
     w.other_flops = 4.0 * (images * p * p * d * v.layers) as f64;
     w
 }
@@ -127,7 +137,14 @@ fn plain_gemm_seconds(work: &Work, repeats: usize) -> f64 {
     best_of(repeats, || {
         for (a, b, c, times) in mats.iter_mut() {
             for _ in 0..*times {
-                faer::linalg::matmul::matmul(c.as_mut(), Accum::Replace, a.as_ref(), b.as_ref(), 1.0f32, Par::rayon(0));
+                faer::linalg::matmul::matmul(
+                    c.as_mut(),
+                    Accum::Replace,
+                    a.as_ref(),
+                    b.as_ref(),
+                    1.0f32,
+                    Par::rayon(0),
+                );
             }
         }
     })
@@ -156,35 +173,54 @@ pub fn peak_rss_bytes() -> Option<u64> {
 /// Runs the benchmark and prints the table.
 pub fn run(args: Args) -> Result<ExitCode> {
     let load_start = Instant::now();
-    let model = FoundryVla::load(&args.model).with_context(|| format!("loading {}", args.model.display()))?;
+    let model = FoundryVla::load(&args.model)
+        .with_context(|| format!("loading {}", args.model.display()))?;
     let load_secs = load_start.elapsed().as_secs_f64();
     let cfg = model.config.clone();
     let (b, n, side) = (args.batch.max(1), cfg.images_per_sample, cfg.vit.img_size);
-    let pixels: Vec<Vec<f32>> = (0..b).map(|i| gaussian_noise(i as u64, n * 3 * side * side)).collect();
-    let prompts: Vec<Vec<i64>> = (0..b).map(|i| demo_prompt(&cfg, n, args.instruction_tokens, i as u64)).collect();
+    let pixels: Vec<Vec<f32>> = (0..b)
+        .map(|i| gaussian_noise(i as u64, n * 3 * side * side))
+        .collect();
+    let prompts: Vec<Vec<i64>> = (0..b)
+        .map(|i| demo_prompt(&cfg, n, args.instruction_tokens, i as u64))
+        .collect();
     let seq = prompts[0].len() + 1;
     let images: Vec<ImageBatch> = pixels
         .iter()
-        .map(|p| ImageBatch { pixels: p, count: n, height: side, width: side })
+        .map(|p| ImageBatch {
+            pixels: p,
+            count: n,
+            height: side,
+            width: side,
+        })
         .collect();
 
     let mut tokens = Vec::new();
-    let vision_t = best_of(args.repeats, || tokens = model.vision.forward(&images, None).unwrap_or_default());
+    let vision_t = best_of(args.repeats, || {
+        tokens = model.vision.forward(&images, None).unwrap_or_default()
+    });
     anyhow::ensure!(!tokens.is_empty(), "vision stage failed");
     let per = tokens.len() / b;
     let prompt_inputs: Vec<PromptInput> = prompts
         .iter()
         .enumerate()
-        .map(|(i, ids)| PromptInput { input_ids: ids, image_tokens: &tokens[i * per..(i + 1) * per] })
+        .map(|(i, ids)| PromptInput {
+            input_ids: ids,
+            image_tokens: &tokens[i * per..(i + 1) * per],
+        })
         .collect();
     let mut cond = Vec::new();
-    let llm_t = best_of(args.repeats, || cond = model.llm.forward(&prompt_inputs, None).unwrap_or_default());
+    let llm_t = best_of(args.repeats, || {
+        cond = model.llm.forward(&prompt_inputs, None).unwrap_or_default()
+    });
     anyhow::ensure!(!cond.is_empty(), "llm stage failed");
     let (t, a) = (cfg.horizon(), cfg.action_dim);
     let proprio = vec![0.1f32; cfg.proprio_steps() * cfg.proprio_dim];
     let actions = vec![0.0f32; t * a];
     let mask: Vec<bool> = (0..t).map(|i| i < cfg.past).collect();
-    let noise: Vec<Vec<f32>> = (0..b).map(|i| gaussian_noise(100 + i as u64, t * a)).collect();
+    let noise: Vec<Vec<f32>> = (0..b)
+        .map(|i| gaussian_noise(100 + i as u64, t * a))
+        .collect();
     let cd = cfg.cond_dim();
     let flows: Vec<FlowInput> = (0..b)
         .map(|i| FlowInput {
@@ -196,7 +232,12 @@ pub fn run(args: Args) -> Result<ExitCode> {
         })
         .collect();
     let mut out = Vec::new();
-    let flow_t = best_of(args.repeats, || out = model.head.sample(&flows, args.flow_steps, None).unwrap_or_default());
+    let flow_t = best_of(args.repeats, || {
+        out = model
+            .head
+            .sample(&flows, args.flow_steps, None)
+            .unwrap_or_default()
+    });
     anyhow::ensure!(!out.is_empty(), "flow stage failed");
 
     println!(
@@ -204,7 +245,10 @@ pub fn run(args: Args) -> Result<ExitCode> {
         args.flow_steps,
         rayon_threads()
     );
-    println!("{:<8} {:>10} {:>10} {:>12} {:>12} {:>9}", "stage", "time ms", "GFLOP", "GFLOP/s", "faer GEMM/s", "ratio");
+    println!(
+        "{:<8} {:>10} {:>10} {:>12} {:>12} {:>9}",
+        "stage", "time ms", "GFLOP", "GFLOP/s", "faer GEMM/s", "ratio"
+    );
     let works = [
         ("vision", vision_work(&cfg, b * n), vision_t),
         ("llm", llm_work(&cfg, b, seq), llm_t),
@@ -235,7 +279,10 @@ pub fn run(args: Args) -> Result<ExitCode> {
         total.1 / total.0 / 1e9
     );
     if let Some(rss) = peak_rss_bytes() {
-        println!("peak resident memory: {:.2} GiB", rss as f64 / (1u64 << 30) as f64);
+        println!(
+            "peak resident memory: {:.2} GiB",
+            rss as f64 / (1u64 << 30) as f64
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -30,7 +30,10 @@ pub struct Args {
 pub fn run(args: Args) -> Result<ExitCode> {
     let (input, output) = match (args.checkpoint, args.output, args.model) {
         (Some(input), Some(output), None) => (input, output),
-        (None, None, Some(dir)) => (pick_checkpoint(&dir)?, vla_runtime::models::foundry_vla::weights_path(&dir)),
+        (None, None, Some(dir)) => (
+            pick_checkpoint(&dir)?,
+            vla_runtime::models::foundry_vla::weights_path(&dir),
+        ),
         _ => bail!("give either CHECKPOINT --output FILE, or --model DIR"),
     };
     convert_file(&input, &output)?;
@@ -65,12 +68,20 @@ pub fn pick_checkpoint(dir: &Path) -> Result<PathBuf> {
     let ema = config.ema.is_some_and(|e| e.enabled);
     let prefix = if ema { "ema_" } else { "checkpoint_" };
     let folder = dir.join("checkpoints");
-    let entries = std::fs::read_dir(&folder).with_context(|| format!("listing {}", folder.display()))?;
+    let entries =
+        std::fs::read_dir(&folder).with_context(|| format!("listing {}", folder.display()))?;
     let mut best: Option<(u64, PathBuf)> = None;
     for entry in entries {
         let path = entry?.path();
-        let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
-        let Some(number) = name.strip_prefix(prefix).and_then(|n| n.strip_suffix(".pt")) else { continue };
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let Some(number) = name
+            .strip_prefix(prefix)
+            .and_then(|n| n.strip_suffix(".pt"))
+        else {
+            continue;
+        };
         if let Ok(n) = number.parse::<u64>() {
             if best.as_ref().is_none_or(|(b, _)| n > *b) {
                 best = Some((n, path));

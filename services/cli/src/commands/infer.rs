@@ -35,11 +35,16 @@ pub struct Args {
 
 /// Runs the forward pass.
 pub fn run(args: Args) -> Result<ExitCode> {
-    let model = FoundryVla::load(&args.model).with_context(|| format!("loading {}", args.model.display()))?;
+    let model = FoundryVla::load(&args.model)
+        .with_context(|| format!("loading {}", args.model.display()))?;
     let samples = SampleInputs::read_batch(&args.inputs, args.seed)
         .with_context(|| format!("reading {}", args.inputs.display()))?;
     let mut trace = Trace::new();
-    let actions = model.generate(&samples, args.flow_steps, args.intermediates.then_some(&mut trace))?;
+    let actions = model.generate(
+        &samples,
+        args.flow_steps,
+        args.intermediates.then_some(&mut trace),
+    )?;
     let cfg = &model.config;
     let mut tensors = if args.intermediates {
         trace.tensors().to_vec()
@@ -52,6 +57,10 @@ pub fn run(args: Args) -> Result<ExitCode> {
     };
     tensors.sort_by(|a, b| a.name.cmp(&b.name));
     write_safetensors(&args.output, &tensors, StoreAs::F32)?;
-    println!("wrote {} tensors to {}", tensors.len(), args.output.display());
+    println!(
+        "wrote {} tensors to {}",
+        tensors.len(),
+        args.output.display()
+    );
     Ok(ExitCode::SUCCESS)
 }

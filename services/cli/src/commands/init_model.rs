@@ -36,7 +36,9 @@ pub fn run(args: Args) -> Result<ExitCode> {
     };
     let bytes_per = if store == StoreAs::F32 { 4 } else { 2 };
     let bar = super::progress_bar((element_count(preset)? * bytes_per) as u64, "weights");
-    write_model(preset, args.seed, &args.out, store, &|n| bar.set_position((n * bytes_per) as u64))?;
+    write_model(preset, args.seed, &args.out, store, &|n| {
+        bar.set_position((n * bytes_per) as u64)
+    })?;
     bar.finish_and_clear();
     println!("wrote {} model to {}", preset.name(), args.out.display());
     Ok(ExitCode::SUCCESS)

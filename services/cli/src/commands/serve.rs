@@ -1,0 +1,192 @@
+//! `vla-mesh serve vision|llm|flow|router`: one mesh process.
+//!
+//! A stage worker loads only its own stage's weights and serves batches on its own key until
+//! SIGINT or SIGTERM; the router serves robots for every `--model` it is given. Any number of
+//! each may run, on any machines that reach each other through Zenoh.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{anyhow, bail, Context, Result};
+use vla_mesh_protocol::Stage;
+use vla_router::{RouterConfig, ServedModel};
+use vla_worker::WorkerConfig;
+
+use crate::mesh_args::{MeshArgs, Role};
+
+/// Arguments of `vla-mesh serve`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    what: Serve,
+}
+
+#[derive(clap::Subcommand)]
+enum Serve {
+    /// The vision stage: images → image tokens.
+    Vision(WorkerArgs),
+    /// The LLM stage: prompt + image tokens → action-token conditioning.
+    Llm(WorkerArgs),
+    /// The flow stage: conditioning + proprioception + past actions → action chunk.
+    Flow(WorkerArgs),
+    /// The router: the robots' entry point.
+    Router(RouterArgs),
+}
+
+/// Flags of a stage worker.
+#[derive(clap::Args)]
+pub struct WorkerArgs {
+    /// Model folder (config.yaml, vlm_config_model.yaml, model.safetensors).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Model id in key expressions (default: the folder's name).
+    #[arg(long)]
+    pub model_id: Option<String>,
+    /// This replica's id (default: stage, pid and a random suffix).
+    #[arg(long)]
+    pub worker_id: Option<String>,
+    /// Batches computing at once.
+    #[arg(long, default_value_t = vla_worker::DEFAULT_CAPACITY)]
+    pub capacity: u32,
+    /// Batches that may wait in the worker's queue before new ones are refused as overloaded.
+    #[arg(long, default_value_t = vla_worker::DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
+    /// Most requests in one batch.
+    #[arg(long, default_value_t = vla_worker::DEFAULT_MAX_BATCH)]
+    pub max_batch: usize,
+    /// Flow-matching steps (flow stage only).
+    #[arg(long, default_value_t = vla_worker::DEFAULT_FLOW_STEPS)]
+    pub flow_steps: usize,
+    #[command(flatten)]
+    pub mesh: MeshArgs,
+}
+
+impl WorkerArgs {
+    /// The worker config these flags describe.
+    pub fn config(&self, stage: Stage) -> WorkerConfig {
+        let mut config = WorkerConfig::new(stage, &self.model);
+        config.fleet = self.mesh.fleet.clone();
+        if let Some(id) = &self.model_id {
+            config.model_id = id.clone();
+        }
+        if let Some(id) = &self.worker_id {
+            config.worker_id = id.clone();
+        }
+        config.capacity = self.capacity;
+        config.queue_depth = self.queue_depth;
+        config.max_batch = self.max_batch;
+        config.flow_steps = self.flow_steps;
+        config
+    }
+}
+
+/// Flags of the router.
+#[derive(clap::Args)]
+pub struct RouterArgs {
+    /// A model to serve, as DIR or ID=DIR (repeatable). The id defaults to the folder's name.
+    #[arg(long = "model", required = true)]
+    pub models: Vec<String>,
+    /// Most requests per stage batch.
+    #[arg(long, default_value_t = 8)]
+    pub max_batch: usize,
+    /// Longest a request waits in a stage queue for its batch to fill, in milliseconds.
+    #[arg(long, default_value_t = 5)]
+    pub max_queue_delay_ms: u64,
+    /// Requests each stage queue holds before new ones are refused as overloaded.
+    #[arg(long, default_value_t = 64)]
+    pub queue_capacity: usize,
+    /// Deadline of requests that carry none, in milliseconds.
+    #[arg(long, default_value_t = 10_000)]
+    pub default_timeout_ms: u64,
+    #[command(flatten)]
+    pub mesh: MeshArgs,
+}
+
+impl RouterArgs {
+    /// The router config these flags describe.
+    pub fn config(&self) -> Result<RouterConfig> {
+        let models = self
+            .models
+            .iter()
+            .map(|m| parse_model(m))
+            .collect::<Result<Vec<_>>>()?;
+        let mut config = RouterConfig::new(models);
+        config.fleet = self.mesh.fleet.clone();
+        config.max_batch = self.max_batch;
+        config.max_queue_delay = Duration::from_millis(self.max_queue_delay_ms);
+        config.queue_capacity = self.queue_capacity;
+        config.default_timeout = Duration::from_millis(self.default_timeout_ms);
+        Ok(config)
+    }
+}
+
+/// `DIR` or `ID=DIR`.
+pub fn parse_model(spec: &str) -> Result<ServedModel> {
+    let (id, dir) = match spec.split_once('=') {
+        Some((id, dir)) => (id.to_owned(), PathBuf::from(dir)),
+        None => {
+            let dir = PathBuf::from(spec);
+            let id = dir
+                .file_name()
+                .and_then(|n| n.to_str())
+                .ok_or_else(|| anyhow!("cannot take a model id from `{spec}`; use ID=DIR"))?
+                .to_owned();
+            (id, dir)
+        }
+    };
+    if !dir.is_dir() {
+        bail!("model folder {} does not exist", dir.display());
+    }
+    Ok(ServedModel { id, dir })
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            tokio::select! {
+                _ = tokio::signal::ctrl_c() => {}
+                _ = term.recv() => {}
+            }
+            return;
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// A tokio runtime for a mesh process.
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")
+}
+
+/// Runs one mesh process.
+pub fn run(args: Args) -> Result<ExitCode> {
+    runtime()?.block_on(async move {
+        match args.what {
+            Serve::Router(r) => {
+                let config = r.config()?;
+                let listen = r.mesh.listen_endpoints(Role::Hub)?;
+                let session = r.mesh.listening_on(listen.clone()).open(Role::Hub).await?;
+                println!("router listening on {}", listen.join(" "));
+                vla_router::run(session, config, shutdown_signal()).await?;
+            }
+            Serve::Vision(w) => serve_worker(Stage::Vision, w).await?,
+            Serve::Llm(w) => serve_worker(Stage::Llm, w).await?,
+            Serve::Flow(w) => serve_worker(Stage::Flow, w).await?,
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}
+
+async fn serve_worker(stage: Stage, args: WorkerArgs) -> Result<()> {
+    let config = args.config(stage);
+    let session = args.mesh.open(Role::Member).await?;
+    vla_worker::run(session, config, shutdown_signal()).await?;
+    Ok(())
+}

@@ -1,0 +1,149 @@
+//! `vla-mesh up`: the embedded default mesh in one command.
+//!
+//! Starts a router and one worker of each stage (each on its own Zenoh session, connected over
+//! loopback exactly as separate processes would be) on a built-in tiny model written by
+//! init-model's `tiny` preset, listening on 127.0.0.1 only with multicast scouting off. It prints
+//! where to send requests. With `--robots N` it also runs a simulated fleet for `--duration`
+//! seconds, prints the fleet's report and exits with its status; otherwise it serves until
+//! Ctrl-C.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::{anyhow, Context, Result};
+use vla_mesh_protocol::{keys, Stage};
+use vla_router::{RouterConfig, ServedModel};
+use vla_runtime::models::foundry_vla::init::{write_model, Preset};
+use vla_runtime::models::foundry_vla::FoundryVlaConfig;
+use vla_runtime::weights::StoreAs;
+use vla_worker::WorkerConfig;
+
+use crate::fleet::FleetPlan;
+use crate::mesh_args::{MeshArgs, Role};
+
+/// Arguments of `vla-mesh up`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model folder to serve (default: the built-in tiny model).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Also run this many simulated robots, then exit with the fleet's status.
+    #[arg(long)]
+    robots: Option<usize>,
+    /// Replans per second per simulated robot.
+    #[arg(long, default_value_t = 5.0)]
+    rate: f64,
+    /// Seconds the simulated fleet runs.
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Most requests per stage batch.
+    #[arg(long, default_value_t = 8)]
+    max_batch: usize,
+    /// Longest a request waits for its batch to fill, in milliseconds.
+    #[arg(long, default_value_t = 5)]
+    max_queue_delay_ms: u64,
+    #[command(flatten)]
+    mesh: MeshArgs,
+}
+
+/// The folder name, as a model id.
+pub fn folder_id(dir: &Path) -> String {
+    dir.file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("model")
+        .to_owned()
+}
+
+/// The built-in model's folder, written on first use (seed 0; the same on every machine).
+pub fn embedded_model() -> Result<PathBuf> {
+    let dir = std::env::temp_dir().join("vla-mesh").join("tiny");
+    if FoundryVlaConfig::from_dir(&dir).is_ok() && dir.join("model.safetensors").is_file() {
+        return Ok(dir);
+    }
+    let staging = dir.with_extension(format!("partial-{}", std::process::id()));
+    write_model(Preset::Tiny, 0, &staging, StoreAs::F32, &|_| {})
+        .context("writing the embedded tiny model")?;
+    match std::fs::rename(&staging, &dir) {
+        Ok(()) => Ok(dir),
+        // Another process won the race and wrote the same files.
+        Err(_) if dir.join("model.safetensors").is_file() => {
+            std::fs::remove_dir_all(&staging).ok();
+            Ok(dir)
+        }
+        Err(e) => Err(anyhow!("installing {}: {e}", dir.display())),
+    }
+}
+
+/// Runs the embedded mesh.
+pub fn run(args: Args) -> Result<ExitCode> {
+    let dir = match &args.model {
+        Some(dir) => dir.clone(),
+        None => embedded_model()?,
+    };
+    let cfg =
+        FoundryVlaConfig::from_dir(&dir).with_context(|| format!("reading {}", dir.display()))?;
+    let model = folder_id(&dir);
+    super::serve::runtime()?.block_on(async move {
+        let endpoints = args.mesh.listen_endpoints(Role::Hub)?;
+        let router_session = args.mesh.listening_on(endpoints.clone()).open(Role::Hub).await?;
+        let mut router_config = RouterConfig::new(vec![ServedModel { id: model.clone(), dir: dir.clone() }]);
+        router_config.fleet = args.mesh.fleet.clone();
+        router_config.max_batch = args.max_batch;
+        router_config.max_queue_delay = Duration::from_millis(args.max_queue_delay_ms);
+        // Dropping the last handle of a zenoh session closes it: keep one of each for the
+        // mesh's lifetime.
+        let mut sessions = vec![router_session.clone()];
+        let router = vla_router::start(router_session, router_config).await?;
+        let member = MeshArgs {
+            connect: endpoints.clone(),
+            listen: vec![],
+            ..args.mesh.clone()
+        };
+        let mut workers = Vec::new();
+        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
+            let mut config = WorkerConfig::new(stage, &dir);
+            config.fleet = args.mesh.fleet.clone();
+            config.model_id = model.clone();
+            let session = member.open(Role::Member).await?;
+            sessions.push(session.clone());
+            workers.push(vla_worker::start(session, config).await?);
+        }
+        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
+            tokio::time::timeout(Duration::from_secs(30), router.wait_for_replicas(&model, stage, 1))
+                .await
+                .map_err(|_| anyhow!("the {} worker did not appear within 30 s", stage.as_str()))?;
+        }
+        println!("vla-mesh up: serving model `{model}` from {}", dir.display());
+        println!("  router endpoint: {}", endpoints.join(" "));
+        println!("  send requests to: {}", keys::infer(&args.mesh.fleet, &model)?);
+        println!("  metrics: not exported yet (see the operations issue)");
+        let code = match args.robots {
+            Some(robots) => {
+                let client = MeshArgs { connect: endpoints.clone(), listen: vec![], ..args.mesh.clone() };
+                let session = client.open(Role::Client).await?;
+                let plan = FleetPlan {
+                    fleet: args.mesh.fleet.clone(),
+                    model: model.clone(),
+                    robots,
+                    rate_hz: args.rate,
+                    duration: Duration::from_secs_f64(args.duration.max(0.0)),
+                    timeout_ms: 2000,
+                };
+                let report = super::robots::drive(&session, &cfg, &plan).await?;
+                super::robots::exit_code(&report)
+            }
+            None => {
+                println!("  try: vla-mesh robots --count 8 --rate 5 --duration 10   (Ctrl-C stops the mesh)");
+                super::serve::shutdown_signal().await;
+                ExitCode::SUCCESS
+            }
+        };
+        for worker in workers {
+            worker.stop().await?;
+        }
+        router.shutdown().await?;
+        drop(sessions);
+        Ok(code)
+    })
+}
