@@ -18,7 +18,7 @@
 //! FIFO rather than earliest-deadline-first: robots of one fleet send similar budgets, so arrival
 //! order is deadline order in practice, and FIFO cannot starve a robot that sends long budgets.
 //!
-//! The batcher wraps this state in a mutex and a wake-up ([`crate::batcher`]); the tests below
+//! The batcher wraps this state in a mutex and a wake-up (`batcher`); the tests below
 //! drive it directly.
 
 use std::collections::VecDeque;

@@ -7,7 +7,7 @@
 //!
 //! In: liveliness samples on `vla/<fleet>/live/worker/**`, from a subscriber declared with
 //! history so the tokens alive before the router started arrive first, then Put and Delete events
-//! ([`watch_workers`]). Tokens of models or stages this router does not serve are ignored. Out: a
+//! (`watch_workers`). Tokens of models or stages this router does not serve are ignored. Out: a
 //! [`Lease`] on one replica per batch, which carries the worker's stage key and a signal that fires
 //! the moment the replica's token is deleted, so the batch in flight there fails over at once
 //! instead of waiting for its timeout.

@@ -650,3 +650,104 @@ async fn a_stage_without_replicas_means_unavailable_at_once() {
     }
     mesh.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_last_replica_vanishing_answers_its_requests_unavailable_at_once() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    let mesh = Mesh::start(dir, |c| {
+        c.max_batch = 1;
+        c.max_queue_delay = Duration::ZERO;
+    })
+    .await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
+    let vanishing = Behaviour {
+        vanish: Some(Arc::new(AtomicBool::new(false))),
+        capacity: Some(1),
+        ..Behaviour::default()
+    };
+    let f = mesh.worker(Stage::Flow, "f0", vanishing, 1).await;
+    let started = Instant::now();
+    let requests: Vec<_> = (1..=3)
+        .map(|i| request(&mesh.rules, i, 0.1, 8000))
+        .collect();
+    let answers = ask_all(&mesh, requests).await;
+    for answer in &answers {
+        assert_eq!(
+            code(answer),
+            Some(ErrorCode::Unavailable),
+            "{}",
+            message(answer)
+        );
+        assert!(message(answer).contains("flow"), "{}", message(answer));
+    }
+    // Nobody waited for the 8 s deadline.
+    assert!(
+        started.elapsed() < Duration::from_secs(4),
+        "{:?}",
+        started.elapsed()
+    );
+    assert!(f.has_vanished());
+    assert_eq!(
+        f.batch_sizes(),
+        [1],
+        "only the first batch reached the worker"
+    );
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn shutdown_answers_requests_still_in_flight() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    let mut mesh = Mesh::start(dir, |_| {}).await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
+    let slow = Behaviour {
+        delay: Duration::from_secs(2),
+        ..Behaviour::default()
+    };
+    let f = mesh.worker(Stage::Flow, "f0", slow, 1).await;
+    let pending = {
+        let robot = mesh.robot.clone();
+        let (req, tensors) = request(&mesh.rules, 4, 0.1, 8000);
+        tokio::spawn(async move {
+            client::infer(&robot, FLEET, &req, &tensors, Duration::from_secs(10)).await
+        })
+    };
+    f.wait_batches(1).await;
+    let started = Instant::now();
+    let router = mesh.router.take().expect("router");
+    within("router shutdown", 10, router.shutdown())
+        .await
+        .unwrap();
+    let answer = within("the in-flight reply", 10, pending)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(code(&answer), Some(ErrorCode::Unavailable));
+    assert!(
+        message(&answer).contains("shutting down"),
+        "{}",
+        message(&answer)
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(1),
+        "{:?}",
+        started.elapsed()
+    );
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}
