@@ -306,6 +306,11 @@ async fn a_slow_worker_yields_deadline_exceeded_at_the_deadline_not_later() {
         "answered after {elapsed:?} for a 300 ms deadline"
     );
     assert_eq!(f.batch_sizes(), [1], "the batch did reach the slow worker");
+    let budget = f.received.lock().unwrap()[0].budget_ms;
+    assert!(
+        budget > 0 && budget <= 300,
+        "flow budget_ms {budget} for a 300 ms deadline"
+    );
     for w in [v, l, f] {
         w.stop().await;
     }
