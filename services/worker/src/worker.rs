@@ -1,0 +1,313 @@
+//! The Zenoh side of a worker: its queryables, its liveliness token and the serving loop.
+//!
+//! [`start`] loads the stage on a blocking thread, then declares, in this order, the stage
+//! queryable (its callback feeds `batch`'s bounded queue), the info queryable (answered from a
+//! pre-encoded `WorkerInfo` frame) and the liveliness token, so that anyone who sees the token can
+//! query at once. The serving loop takes a compute slot (there are `capacity`), then a queued
+//! query, and computes it on a blocking thread with `process::answer`, which also sends the reply:
+//! the `Query` is held until then, so each gets exactly one answer.
+//!
+//! Stopping (a [`WorkerHandle::stop`], the end of [`WorkerHandle::serve_until`]'s future, or
+//! dropping the handle) closes the queue, so queries still queued and any that arrive from then
+//! on are answered `unavailable` at once; waits for computing batches to finish and reply; then
+//! undeclares the liveliness token (its Delete tells the router this replica is gone) and only
+//! then the queryables. Keeping the stage queryable until last means a query in flight during
+//! shutdown gets an explicit `unavailable` rather than an empty reply set.
+
+use std::future::Future;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::Arc;
+
+use tokio::sync::{mpsc, watch, Semaphore};
+use tokio::task::JoinHandle;
+use vla_mesh_protocol::{encode, keys, WorkerInfo, WorkerToken};
+use zenoh::key_expr::KeyExpr;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::query::{Query, Queryable};
+use zenoh::{Session, Wait};
+
+use crate::batch::{self, Pending};
+use crate::process::{self, Answer, BatchContext};
+use crate::stages::{weights_fingerprint, Stage};
+use crate::{WorkerConfig, WorkerError};
+
+/// A running worker. Dropping it stops the worker too, without waiting.
+#[derive(Debug)]
+pub struct WorkerHandle {
+    token: WorkerToken,
+    stop: watch::Sender<bool>,
+    task: JoinHandle<Result<(), WorkerError>>,
+}
+
+impl WorkerHandle {
+    /// What the worker announces: fleet, stage, model, worker id and max items per batch.
+    pub fn token(&self) -> &WorkerToken {
+        &self.token
+    }
+
+    /// The worker's id.
+    pub fn worker_id(&self) -> &str {
+        &self.token.worker_id
+    }
+
+    /// Stops the worker and waits until its queryables and token are undeclared.
+    pub async fn stop(self) -> Result<(), WorkerError> {
+        // A send error means the loop already ended; its result is in the task either way.
+        let _ = self.stop.send(true);
+        join(self.task).await
+    }
+
+    /// Serves until `shutdown` resolves, then stops; returns early if the worker fails.
+    pub async fn serve_until(
+        mut self,
+        shutdown: impl Future<Output = ()>,
+    ) -> Result<(), WorkerError> {
+        tokio::select! {
+            () = shutdown => self.stop().await,
+            result = &mut self.task => flatten(result),
+        }
+    }
+}
+
+async fn join(task: JoinHandle<Result<(), WorkerError>>) -> Result<(), WorkerError> {
+    flatten(task.await)
+}
+
+fn flatten(
+    result: Result<Result<(), WorkerError>, tokio::task::JoinError>,
+) -> Result<(), WorkerError> {
+    result.map_err(|err| WorkerError::Internal(format!("the serving loop died: {err}")))?
+}
+
+/// Everything declared on the session, undeclared in order on stop.
+struct Declared {
+    stage: Queryable<()>,
+    info: Queryable<()>,
+    token: LivelinessToken,
+}
+
+/// Loads stage `S` and declares it on `session`; see the module docs.
+pub(crate) async fn start<S: Stage>(
+    session: Session,
+    config: WorkerConfig,
+) -> Result<WorkerHandle, WorkerError> {
+    let token = config.token()?;
+    let stage_key = token.stage_key()?;
+    let info_key = keys::worker_info(
+        &config.fleet,
+        config.stage,
+        &config.model_id,
+        &config.worker_id,
+    )?;
+    let live_key = token.key()?;
+    let reply_key = key_expr(&stage_key)?;
+    let info_reply_key = key_expr(&info_key)?;
+
+    let load_config = config.clone();
+    let (stage, fingerprint) = tokio::task::spawn_blocking(move || {
+        let stage = S::load(&load_config)?;
+        let path = S::weights_file(&load_config);
+        let fingerprint = weights_fingerprint(&path).unwrap_or_else(|err| {
+            tracing::warn!(path = %path.display(), error = %err, "no weights fingerprint");
+            "unknown".to_owned()
+        });
+        Ok::<_, WorkerError>((stage, fingerprint))
+    })
+    .await
+    .map_err(|err| WorkerError::Internal(format!("loading the {} stage died: {err}", S::KIND)))??;
+
+    tracing::info!(
+        stage = %S::KIND,
+        model = %config.model_id,
+        worker = %config.worker_id,
+        key = %stage_key,
+        token = %live_key,
+        capacity = config.capacity,
+        queue_depth = config.queue_depth,
+        max_batch = config.max_batch,
+        weights = %fingerprint,
+        "serving {}",
+        stage.describe()
+    );
+
+    let worker_id = config.worker_id.clone();
+    let overloaded = process::error_frame(
+        &worker_id,
+        WorkerError::Overloaded {
+            worker_id: worker_id.clone(),
+            capacity: config.capacity,
+            queue_depth: config.queue_depth,
+        }
+        .to_body(),
+    );
+    let closed = process::error_frame(
+        &worker_id,
+        WorkerError::ShuttingDown {
+            worker_id: worker_id.clone(),
+        }
+        .to_body(),
+    );
+    let info_frame = encode(
+        &WorkerInfo {
+            worker_id: worker_id.clone(),
+            stage: S::KIND,
+            model: config.model_id.clone(),
+            capacity: token.capacity,
+            model_fingerprint: fingerprint,
+            kernel: KERNEL.to_owned(),
+        },
+        &[],
+    )?;
+
+    let (admission, queue) = batch::queue(config.queue_depth, overloaded, closed.clone());
+    let stage_queryable = session
+        .declare_queryable(stage_key)
+        .callback(move |query| admission.admit(query))
+        .await
+        .map_err(|err| WorkerError::zenoh("declaring the stage queryable", err))?;
+    let info_queryable = session
+        .declare_queryable(info_key)
+        .callback(move |query| answer_info(&query, &info_reply_key, &info_frame))
+        .await
+        .map_err(|err| WorkerError::zenoh("declaring the info queryable", err))?;
+    let live_token = session
+        .liveliness()
+        .declare_token(live_key)
+        .await
+        .map_err(|err| WorkerError::zenoh("declaring the liveliness token", err))?;
+
+    let ctx = Arc::new(BatchContext {
+        stage,
+        model_id: config.model_id.clone(),
+        worker_id,
+        max_batch: config.max_batch,
+        limits: config.limits.clone(),
+    });
+    let declared = Declared {
+        stage: stage_queryable,
+        info: info_queryable,
+        token: live_token,
+    };
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let loop_ = ServeLoop {
+        ctx,
+        reply_key,
+        capacity: config.capacity,
+        closed,
+    };
+    let task = tokio::spawn(loop_.run(queue, declared, stop_rx));
+    Ok(WorkerHandle {
+        token,
+        stop: stop_tx,
+        task,
+    })
+}
+
+/// The GEMM path the runtime computes with, for `WorkerInfo.kernel`: the runtime runs its
+/// matrix products on faer in f32 (the bf16 kernels crate is not wired into it yet).
+const KERNEL: &str = "faer-f32";
+
+fn key_expr(key: &str) -> Result<KeyExpr<'static>, WorkerError> {
+    KeyExpr::try_from(key.to_owned())
+        .map_err(|err| WorkerError::zenoh("parsing a key expression", err))
+}
+
+fn answer_info(query: &Query, key: &KeyExpr<'static>, frame: &[u8]) {
+    if let Err(err) = query.reply(key.clone(), frame.to_vec()).wait() {
+        tracing::warn!(error = %err, "could not answer a worker info query");
+    }
+}
+
+struct ServeLoop<S> {
+    ctx: Arc<BatchContext<S>>,
+    reply_key: KeyExpr<'static>,
+    capacity: u32,
+    closed: Vec<u8>,
+}
+
+impl<S: Stage> ServeLoop<S> {
+    async fn run(
+        self,
+        mut queue: mpsc::Receiver<Pending>,
+        declared: Declared,
+        mut stop: watch::Receiver<bool>,
+    ) -> Result<(), WorkerError> {
+        let slots = Arc::new(Semaphore::new(self.capacity as usize));
+        loop {
+            // A dropped handle (Err) stops the worker like an explicit stop.
+            let slot = tokio::select! {
+                biased;
+                _ = stop.wait_for(|stopped| *stopped) => break,
+                slot = slots.clone().acquire_owned() => slot,
+            };
+            let Ok(slot) = slot else { break };
+            let pending = tokio::select! {
+                biased;
+                _ = stop.wait_for(|stopped| *stopped) => break,
+                pending = queue.recv() => pending,
+            };
+            let Some(pending) = pending else { break };
+            let ctx = Arc::clone(&self.ctx);
+            let key = self.reply_key.clone();
+            tokio::spawn(async move {
+                let Pending { query, arrived } = pending;
+                let computed =
+                    tokio::task::spawn_blocking(move || {
+                        let frame = query.payload().map(|p| p.to_bytes()).unwrap_or_default();
+                        let answer = catch_unwind(AssertUnwindSafe(|| {
+                            process::answer(&ctx, &frame, arrived)
+                        }))
+                        .unwrap_or_else(|_| {
+                            let err = WorkerError::Internal("the batch handler panicked".into());
+                            Answer::ReplyErr(process::error_frame(&ctx.worker_id, err.to_body()))
+                        });
+                        drop(frame);
+                        send(&query, &key, answer);
+                    })
+                    .await;
+                if let Err(err) = computed {
+                    tracing::error!(error = %err, "a batch task died before answering");
+                }
+                drop(slot);
+            });
+        }
+        self.shut_down(queue, declared, &slots).await
+    }
+
+    async fn shut_down(
+        &self,
+        mut queue: mpsc::Receiver<Pending>,
+        declared: Declared,
+        slots: &Semaphore,
+    ) -> Result<(), WorkerError> {
+        let worker = &self.ctx.worker_id;
+        // From here on the callback answers new arrivals `unavailable` itself, so every query
+        // that reaches this worker is answered even while it drains.
+        let refused = batch::refuse_remaining(&mut queue, &self.closed);
+        // Every slot back means every computing batch has replied.
+        let drained = slots.acquire_many(self.capacity).await;
+        drop(drained);
+        let mut first_error = None;
+        if let Err(err) = declared.token.undeclare().await {
+            first_error.get_or_insert(WorkerError::zenoh("undeclaring the liveliness token", err));
+        }
+        if let Err(err) = declared.stage.undeclare().await {
+            first_error.get_or_insert(WorkerError::zenoh("undeclaring the stage queryable", err));
+        }
+        if let Err(err) = declared.info.undeclare().await {
+            first_error.get_or_insert(WorkerError::zenoh("undeclaring the info queryable", err));
+        }
+        tracing::info!(worker = %worker, refused, "stopped");
+        first_error.map_or(Ok(()), Err)
+    }
+}
+
+fn send(query: &Query, key: &KeyExpr<'static>, answer: Answer) {
+    let sent = match answer {
+        Answer::Reply(bytes) => query.reply(key.clone(), bytes).wait(),
+        Answer::ReplyErr(bytes) => query.reply_err(bytes).wait(),
+    };
+    if let Err(err) = sent {
+        tracing::warn!(error = %err, "could not send a batch reply");
+    }
+}
