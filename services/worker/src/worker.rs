@@ -84,6 +84,9 @@ struct Declared {
     stage: Queryable<()>,
     info: Queryable<()>,
     token: LivelinessToken,
+    /// Dropping the last handle of a zenoh session closes it, undeclaring everything above: the
+    /// worker holds one for as long as it serves.
+    _session: Session,
 }
 
 /// Loads stage `S` and declares it on `session`; see the module docs.
@@ -187,6 +190,7 @@ pub(crate) async fn start<S: Stage>(
         stage: stage_queryable,
         info: info_queryable,
         token: live_token,
+        _session: session,
     };
     let (stop_tx, stop_rx) = watch::channel(false);
     let loop_ = ServeLoop {

@@ -99,6 +99,9 @@ pub struct RouterArgs {
     /// Deadline of requests that carry none, in milliseconds.
     #[arg(long, default_value_t = 10_000)]
     pub default_timeout_ms: u64,
+    /// Largest request frame accepted, in bytes; bigger ones are refused before decoding.
+    #[arg(long, default_value_t = vla_mesh_protocol::Limits::default().max_frame_bytes)]
+    pub max_frame_bytes: usize,
     #[command(flatten)]
     pub mesh: MeshArgs,
 }
@@ -117,6 +120,7 @@ impl RouterArgs {
         config.max_queue_delay = Duration::from_millis(self.max_queue_delay_ms);
         config.queue_capacity = self.queue_capacity;
         config.default_timeout = Duration::from_millis(self.default_timeout_ms);
+        config.limits.max_frame_bytes = self.max_frame_bytes;
         Ok(config)
     }
 }

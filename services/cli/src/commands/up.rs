@@ -91,9 +91,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
         router_config.fleet = args.mesh.fleet.clone();
         router_config.max_batch = args.max_batch;
         router_config.max_queue_delay = Duration::from_millis(args.max_queue_delay_ms);
-        // Dropping the last handle of a zenoh session closes it: keep one of each for the
-        // mesh's lifetime.
-        let mut sessions = vec![router_session.clone()];
         let router = vla_router::start(router_session, router_config).await?;
         let member = MeshArgs {
             connect: endpoints.clone(),
@@ -106,7 +103,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
             config.fleet = args.mesh.fleet.clone();
             config.model_id = model.clone();
             let session = member.open(Role::Member).await?;
-            sessions.push(session.clone());
             workers.push(vla_worker::start(session, config).await?);
         }
         for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
@@ -143,7 +139,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
             worker.stop().await?;
         }
         router.shutdown().await?;
-        drop(sessions);
         Ok(code)
     })
 }

@@ -1,0 +1,236 @@
+//! Harness for the end-to-end tests: real `vla-mesh` processes on loopback, a robot-side Zenoh
+//! client, and request builders whose results the in-process model can recompute.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use vla_mesh_protocol::messages::tensor_names as names;
+use vla_mesh_protocol::{keys, InferOutcome, InferReply, InferRequest, WireTensor, WorkerToken};
+use vla_runtime::models::foundry_vla::init::demo_prompt;
+use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs};
+use vla_runtime::noise::gaussian_noise;
+
+/// The binary under test.
+pub const BIN: &str = env!("CARGO_BIN_EXE_vla-mesh");
+
+/// A scratch folder unique to this test process and `name`.
+pub fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("vla-e2e-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("scratch dir");
+    dir
+}
+
+/// A tiny model folder written by `vla-mesh init-model` (the binary, not the library).
+pub fn tiny_model(root: &Path) -> PathBuf {
+    let dir = root.join("tiny");
+    let status = Command::new(BIN)
+        .args(["init-model", "--preset", "tiny", "--seed", "7", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .status()
+        .expect("run init-model");
+    assert!(status.success(), "init-model failed");
+    dir
+}
+
+/// A port on 127.0.0.1 that was free a moment ago.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// A child process that is killed when dropped; its output goes to a log file.
+pub struct Proc {
+    pub name: String,
+    pub child: Child,
+    pub log: PathBuf,
+}
+
+impl Proc {
+    /// Starts `vla-mesh ARGS`.
+    pub fn start(name: &str, args: &[String], logs: &Path) -> Proc {
+        let log = logs.join(format!("{name}.log"));
+        let file = std::fs::File::create(&log).unwrap();
+        let child = Command::new(BIN)
+            .args(args)
+            .env("RUST_LOG", "info,zenoh=warn")
+            .stdout(file.try_clone().unwrap())
+            .stderr(file)
+            .spawn()
+            .expect("spawn vla-mesh");
+        Proc { name: name.to_owned(), child, log }
+    }
+
+    /// Still running?
+    pub fn alive(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
+    /// SIGKILL.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// The log so far (for failure messages).
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// A router process listening on `port`.
+pub fn router(model: &Path, port: u16, extra: &[&str], logs: &Path) -> Proc {
+    let mut args: Vec<String> = vec!["serve".into(), "router".into(), "--model".into(), model.display().to_string()];
+    args.extend(["--listen".into(), format!("tcp/127.0.0.1:{port}")]);
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::start("router", &args, logs)
+}
+
+/// A stage worker process connecting to the router on `port`.
+pub fn worker(stage: &str, id: &str, model: &Path, port: u16, logs: &Path) -> Proc {
+    let args: Vec<String> = vec![
+        "serve".into(),
+        stage.into(),
+        "--model".into(),
+        model.display().to_string(),
+        "--worker-id".into(),
+        id.into(),
+        "--connect".into(),
+        format!("tcp/127.0.0.1:{port}"),
+    ];
+    Proc::start(id, &args, logs)
+}
+
+/// A robot-side client session connected to the router on `port`.
+pub async fn client(port: u16) -> zenoh::Session {
+    let mut config = zenoh::Config::default();
+    for (key, value) in [
+        ("mode", "\"client\"".to_owned()),
+        ("scouting/multicast/enabled", "false".to_owned()),
+        ("connect/endpoints", format!("[\"tcp/127.0.0.1:{port}\"]")),
+    ] {
+        config.insert_json5(key, &value).unwrap();
+    }
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        match zenoh::open(config.clone()).await {
+            Ok(session) => return session,
+            Err(e) if Instant::now() < deadline => {
+                eprintln!("client not connected yet: {e}");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+            }
+            Err(e) => panic!("cannot connect to the router on {port}: {e}"),
+        }
+    }
+}
+
+/// Waits (bounded) until the live worker tokens of `fleet` include every `(stage, id)` given.
+pub async fn wait_for_workers(session: &zenoh::Session, ids: &[&str], within: Duration) {
+    let sub = session
+        .liveliness()
+        .declare_subscriber(keys::all_workers("default").unwrap())
+        .history(true)
+        .await
+        .unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    let deadline = tokio::time::Instant::now() + within;
+    while !ids.iter().all(|id| seen.contains(*id)) {
+        let sample = tokio::time::timeout_at(deadline, sub.recv_async())
+            .await
+            .unwrap_or_else(|_| panic!("workers {ids:?} not all live; saw {seen:?}"))
+            .unwrap();
+        if let Ok(token) = WorkerToken::parse(sample.key_expr().as_str()) {
+            match sample.kind() {
+                zenoh::sample::SampleKind::Put => seen.insert(token.worker_id),
+                zenoh::sample::SampleKind::Delete => seen.remove(&token.worker_id),
+            };
+        }
+    }
+}
+
+/// One robot request and the inputs the in-process model needs to recompute it.
+pub struct Probe {
+    pub request: InferRequest,
+    pub tensors: Vec<WireTensor>,
+    pub sample: SampleInputs,
+}
+
+/// The request of robot `robot` at tick `tick`: inputs vary with both, noise from a seed.
+pub fn probe(cfg: &FoundryVlaConfig, model: &str, robot: u64, tick: u64, timeout_ms: u32) -> Probe {
+    let (n, side) = (cfg.images_per_sample, cfg.vit.img_size);
+    let (t, a) = (cfg.horizon(), cfg.action_dim);
+    let images = gaussian_noise(robot * 1000 + tick, n * 3 * side * side);
+    let ids = demo_prompt(cfg, n, 3 + (robot as usize % 4), robot);
+    let proprio = gaussian_noise(robot * 7 + tick + 1, cfg.proprio_steps() * cfg.proprio_dim);
+    let past = gaussian_noise(robot * 13 + tick + 2, cfg.past * a);
+    let seed = robot * 1_000_003 + tick;
+    let request = InferRequest {
+        model: model.to_owned(),
+        robot_id: format!("robot-{robot}"),
+        request_id: robot << 32 | tick,
+        timeout_ms,
+        noise_seed: Some(seed),
+        task_id: None,
+        instruction: None,
+    };
+    let tensors = vec![
+        WireTensor::from_f32(names::IMAGES, vec![n, 3, side, side], &images).unwrap(),
+        WireTensor::from_i64(names::INPUT_IDS, vec![ids.len()], &ids).unwrap(),
+        WireTensor::from_f32(names::PROPRIO, vec![cfg.proprio_steps(), cfg.proprio_dim], &proprio).unwrap(),
+        WireTensor::from_f32(names::PAST_ACTIONS, vec![cfg.past, a], &past).unwrap(),
+    ];
+    let mut actions = vec![0.0; t * a];
+    actions[..cfg.past * a].copy_from_slice(&past);
+    let sample = SampleInputs {
+        input_ids: ids,
+        pixel_values: images,
+        image_count: n,
+        image_height: side,
+        image_width: side,
+        proprio,
+        actions,
+        past_mask: (0..t).map(|i| i < cfg.past).collect(),
+        noise: gaussian_noise(seed, t * a),
+    };
+    Probe { request, tensors, sample }
+}
+
+/// Sends one request; returns the reply and the round-trip time.
+pub async fn send(session: &zenoh::Session, probe: &Probe) -> (Result<(InferReply, Vec<WireTensor>), String>, Duration) {
+    let start = Instant::now();
+    let wait = Duration::from_millis(u64::from(probe.request.timeout_ms) + 3000);
+    let result = vla_router::client::infer(session, "default", &probe.request, &probe.tensors, wait)
+        .await
+        .map_err(|e| e.to_string());
+    (result, start.elapsed())
+}
+
+/// The actions of a successful reply, or the error code.
+pub fn actions_or_code(reply: &(InferReply, Vec<WireTensor>)) -> Result<Vec<f32>, String> {
+    match &reply.0.result {
+        InferOutcome::Ok { .. } => {
+            let t = reply.1.iter().find(|t| t.name == names::ACTIONS).ok_or("no actions tensor")?;
+            t.to_f32().map_err(|e| e.to_string())
+        }
+        InferOutcome::Err(e) => Err(e.code.as_str().to_owned()),
+    }
+}
+
+/// What the in-process model returns for a probe.
+pub fn reference(model: &FoundryVla, probe: &Probe, flow_steps: usize) -> Vec<f32> {
+    model.generate(std::slice::from_ref(&probe.sample), flow_steps, None).unwrap()
+}
+
+/// Largest absolute difference.
+pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "lengths differ");
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}

@@ -1,0 +1,325 @@
+//! The mesh as separate OS processes on loopback: a router, one vision, two LLM and one flow
+//! worker, driven by concurrent robots over real Zenoh sessions.
+//!
+//! What must hold: distribution and batching change no number (every reply equals the
+//! in-process model's actions for the same inputs and noise); batches of several robots form;
+//! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
+//! a replica started later is used without restarting the router; bad input of every kind gets
+//! the right typed error without disturbing other robots or any process; a burst beyond the
+//! queues' capacity is refused as overloaded, quickly.
+
+mod common;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use common::*;
+use vla_mesh_protocol::{InferOutcome, WIRE_VERSION};
+use vla_runtime::models::foundry_vla::FoundryVla;
+
+const FLOW_STEPS: usize = 8;
+
+struct Mesh {
+    port: u16,
+    router: Proc,
+    workers: Vec<Proc>,
+    model: Arc<FoundryVla>,
+    model_dir: std::path::PathBuf,
+    logs: std::path::PathBuf,
+}
+
+impl Mesh {
+    fn start(name: &str, router_flags: &[&str]) -> Mesh {
+        let logs = scratch(name);
+        let model_dir = tiny_model(&logs);
+        let port = free_port();
+        let router = router(&model_dir, port, router_flags, &logs);
+        let workers = vec![
+            worker("vision", "vision-a", &model_dir, port, &logs),
+            worker("llm", "llm-a", &model_dir, port, &logs),
+            worker("llm", "llm-b", &model_dir, port, &logs),
+            worker("flow", "flow-a", &model_dir, port, &logs),
+        ];
+        let model = Arc::new(FoundryVla::load(&model_dir).unwrap());
+        Mesh { port, router, workers, model, model_dir, logs }
+    }
+
+    async fn ready(&self, session: &zenoh::Session) {
+        wait_for_workers(session, &["vision-a", "llm-a", "llm-b", "flow-a"], Duration::from_secs(60)).await;
+        // The router discovers the same tokens; its first good reply proves it is serving.
+        let probe = probe(&self.model.config, "tiny", 999, 0, 5000);
+        for attempt in 0..100 {
+            let (result, _) = send(session, &probe).await;
+            if let Ok(reply) = &result {
+                if actions_or_code(reply).is_ok() {
+                    return;
+                }
+            }
+            assert!(attempt < 99, "router never served: {:?}\n{}", result.err(), self.router.log_text());
+        }
+    }
+
+    fn all_alive(&mut self) -> bool {
+        self.router.alive() && self.workers.iter_mut().all(Proc::alive)
+    }
+}
+
+impl Drop for Mesh {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            std::fs::remove_dir_all(&self.logs).ok();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn twenty_robots_get_exactly_the_in_process_actions_and_batches_form() {
+    let mut mesh = Mesh::start("equal", &["--max-batch", "8", "--max-queue-delay-ms", "20"]);
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..20u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        tasks.spawn(async move {
+            let mut max_batch = 0;
+            for tick in 0..3 {
+                let p = probe(&model.config, "tiny", robot, tick, 10_000);
+                let (result, _) = send(&session, &p).await;
+                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: {e}"));
+                if let InferOutcome::Ok { timings } = &reply.0.result {
+                    max_batch = max_batch.max(timings.stages.iter().map(|s| s.batch_size).max().unwrap_or(0));
+                }
+                let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("robot {robot}: error {code}"));
+                let want = reference(&model, &p, FLOW_STEPS);
+                let d = max_diff(&got, &want);
+                assert!(d <= 1e-6, "robot {robot} tick {tick}: mesh differs from in-process by {d}");
+            }
+            max_batch
+        });
+    }
+    let mut largest = 0;
+    while let Some(done) = tasks.join_next().await {
+        largest = largest.max(done.expect("robot task"));
+    }
+    assert!(largest > 1, "no stage ever batched more than one request");
+    assert!(mesh.all_alive(), "a process exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_restart() {
+    let mut mesh = Mesh::start("kill", &["--max-batch", "4", "--max-queue-delay-ms", "5"]);
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    const TIMEOUT_MS: u32 = 4000;
+    let killed = Arc::new(tokio::sync::Notify::new());
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..20u64 {
+        let (session, model, killed) = (session.clone(), Arc::clone(&mesh.model), Arc::clone(&killed));
+        tasks.spawn(async move {
+            let (mut ok, mut errors, mut after_kill_ok) = (0, Vec::new(), 0);
+            let kill_seen = killed.notified();
+            tokio::pin!(kill_seen);
+            let mut dead = false;
+            for tick in 0..12 {
+                if !dead && futures_poll(&mut kill_seen) {
+                    dead = true;
+                }
+                let p = probe(&model.config, "tiny", robot, tick, TIMEOUT_MS);
+                let (result, elapsed) = send(&session, &p).await;
+                assert!(
+                    elapsed <= Duration::from_millis(u64::from(TIMEOUT_MS) + 1000),
+                    "robot {robot} waited {elapsed:?}, past its deadline"
+                );
+                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
+                assert_eq!(reply.0.request_id, p.request.request_id, "reply for another request");
+                match actions_or_code(&reply) {
+                    Ok(got) => {
+                        assert!(max_diff(&got, &reference(&model, &p, FLOW_STEPS)) <= 1e-6);
+                        ok += 1;
+                        if dead {
+                            after_kill_ok += 1;
+                        }
+                    }
+                    Err(code) => errors.push(code),
+                }
+            }
+            (ok, errors, after_kill_ok)
+        });
+    }
+    // Kill one LLM replica once the load is under way.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let llm_a = mesh.workers.iter_mut().find(|p| p.name == "llm-a").unwrap();
+    llm_a.kill();
+    killed.notify_waiters();
+    let (mut ok, mut after, mut errors) = (0, 0, Vec::new());
+    while let Some(done) = tasks.join_next().await {
+        let (o, e, a) = done.expect("robot task");
+        ok += o;
+        after += a;
+        errors.extend(e);
+    }
+    assert_eq!(ok + errors.len(), 240, "every request gets exactly one reply");
+    assert!(after > 0, "nothing succeeded after the kill");
+    // Retries on the survivor absorb the failure; a rare deadline or unavailable is allowed.
+    assert!(errors.len() <= 12, "too many failures after one replica died: {errors:?}");
+    assert!(mesh.router.alive(), "the router exited");
+
+    // A replica started later is used without restarting anything: stop the other original one.
+    mesh.workers.push(worker("llm", "llm-c", &mesh.model_dir, mesh.port, &mesh.logs));
+    wait_for_workers(&session, &["llm-c"], Duration::from_secs(60)).await;
+    mesh.workers.iter_mut().find(|p| p.name == "llm-b").unwrap().kill();
+    let mut served = 0;
+    for tick in 0..40 {
+        let p = probe(&mesh.model.config, "tiny", 77, 100 + tick, TIMEOUT_MS);
+        if let (Ok(reply), _) = send(&session, &p).await {
+            if let Ok(got) = actions_or_code(&reply) {
+                assert!(max_diff(&got, &reference(&mesh.model, &p, FLOW_STEPS)) <= 1e-6);
+                served += 1;
+            }
+        }
+    }
+    assert!(served >= 30, "only {served} of 40 requests served by the late replica");
+    assert!(mesh.router.alive(), "the router exited");
+}
+
+/// Polls a pinned future once without waiting.
+fn futures_poll<F: std::future::Future>(f: &mut std::pin::Pin<&mut F>) -> bool {
+    let waker = std::task::Waker::noop();
+    let mut cx = std::task::Context::from_waker(waker);
+    f.as_mut().poll(&mut cx).is_ready()
+}
+
+fn error_code(result: Result<(vla_mesh_protocol::InferReply, Vec<vla_mesh_protocol::WireTensor>), String>) -> String {
+    match result {
+        Ok(reply) => match actions_or_code(&reply) {
+            Ok(_) => "ok".into(),
+            Err(code) => code,
+        },
+        Err(e) => format!("transport: {e}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bad_input_gets_typed_errors_and_disturbs_nobody() {
+    let mut mesh = Mesh::start("bad", &["--max-frame-bytes", "4000000"]);
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let cfg = mesh.model.config.clone();
+
+    // Good robots keep going while the bad ones send.
+    let mut good = tokio::task::JoinSet::new();
+    for robot in 0..4u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        good.spawn(async move {
+            for tick in 0..10 {
+                let p = probe(&model.config, "tiny", robot, tick, 10_000);
+                let (result, _) = send(&session, &p).await;
+                let got = actions_or_code(&result.expect("reply")).expect("good request failed");
+                assert!(max_diff(&got, &reference(&model, &p, FLOW_STEPS)) <= 1e-6);
+            }
+        });
+    }
+
+    let key = "vla/default/infer/tiny";
+    let raw = |bytes: Vec<u8>| {
+        let session = session.clone();
+        async move {
+            vla_router::client::infer_bytes(&session, key, bytes, Duration::from_secs(10))
+                .await
+                .map_err(|e| e.to_string())
+        }
+    };
+    assert_eq!(error_code(raw(b"certainly not a frame".to_vec()).await), "invalid_request");
+    let good_frame = {
+        let p = probe(&cfg, "tiny", 50, 0, 5000);
+        vla_mesh_protocol::encode(&p.request, &p.tensors).unwrap()
+    };
+    let mut other_version = good_frame.clone();
+    other_version[4..6].copy_from_slice(&(WIRE_VERSION + 1).to_le_bytes());
+    assert_eq!(error_code(raw(other_version).await), "invalid_request");
+    let truncated = good_frame[..good_frame.len() / 2].to_vec();
+    assert_eq!(error_code(raw(truncated).await), "invalid_request");
+
+    let mut unknown = probe(&cfg, "tiny", 51, 0, 5000);
+    unknown.request.model = "no-such-model".into();
+    let (r, _) = vla_router_send(&session, &unknown, "vla/default/infer/no-such-model").await;
+    assert_eq!(error_code(r), "unknown_model");
+
+    let mut nan = probe(&cfg, "tiny", 52, 0, 5000);
+    let mut values = nan.tensors[2].to_f32().unwrap();
+    values[1] = f32::NAN;
+    nan.tensors[2] = vla_mesh_protocol::WireTensor::from_f32("proprio", nan.tensors[2].shape.clone(), &values).unwrap();
+    assert_eq!(error_code(send(&session, &nan).await.0), "invalid_request");
+
+    let mut shape = probe(&cfg, "tiny", 53, 0, 5000);
+    let v = shape.tensors[3].to_f32().unwrap();
+    shape.tensors[3] = vla_mesh_protocol::WireTensor::from_f32("past_actions", vec![v.len()], &v).unwrap();
+    assert_eq!(error_code(send(&session, &shape).await.0), "invalid_request");
+
+    let mut dtype = probe(&cfg, "tiny", 54, 0, 5000);
+    let n = dtype.tensors[0].numel();
+    dtype.tensors[0] = vla_mesh_protocol::WireTensor::from_i64("images", dtype.tensors[0].shape.clone(), &vec![1; n]).unwrap();
+    assert_eq!(error_code(send(&session, &dtype).await.0), "invalid_request");
+
+    let mut placeholders = probe(&cfg, "tiny", 55, 0, 5000);
+    let mut ids = placeholders.tensors[1].to_i64().unwrap();
+    let at = ids.iter().position(|&id| id == cfg.image_token_id).unwrap();
+    ids[at] = 20;
+    placeholders.tensors[1] = vla_mesh_protocol::WireTensor::from_i64("input_ids", vec![ids.len()], &ids).unwrap();
+    assert_eq!(error_code(send(&session, &placeholders).await.0), "invalid_request");
+
+    let mut oversize = probe(&cfg, "tiny", 56, 0, 5000);
+    let big = vec![0.0f32; 1_200_000];
+    oversize.tensors.push(vla_mesh_protocol::WireTensor::from_f32("padding", vec![big.len()], &big).unwrap());
+    assert_eq!(error_code(send(&session, &oversize).await.0), "invalid_request");
+
+    while let Some(done) = good.join_next().await {
+        done.expect("a good robot was disturbed");
+    }
+    assert!(mesh.all_alive(), "a process exited");
+}
+
+async fn vla_router_send(
+    session: &zenoh::Session,
+    p: &Probe,
+    key: &str,
+) -> (Result<(vla_mesh_protocol::InferReply, Vec<vla_mesh_protocol::WireTensor>), String>, Duration) {
+    let start = std::time::Instant::now();
+    let frame = vla_mesh_protocol::encode(&p.request, &p.tensors).unwrap();
+    let r = vla_router::client::infer_bytes(session, key, frame, Duration::from_secs(10))
+        .await
+        .map_err(|e| e.to_string());
+    (r, start.elapsed())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_burst_beyond_capacity_is_refused_as_overloaded_quickly() {
+    let mut mesh = Mesh::start("overload", &["--queue-capacity", "2", "--max-batch", "1", "--max-queue-delay-ms", "0"]);
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..120u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        tasks.spawn(async move {
+            let p = probe(&model.config, "tiny", robot, 0, 20_000);
+            let (result, elapsed) = send(&session, &p).await;
+            (error_code(result), elapsed)
+        });
+    }
+    let (mut overloaded, mut ok, mut slowest_refusal) = (0, 0, Duration::ZERO);
+    while let Some(done) = tasks.join_next().await {
+        let (code, elapsed) = done.unwrap();
+        match code.as_str() {
+            "overloaded" => {
+                overloaded += 1;
+                slowest_refusal = slowest_refusal.max(elapsed);
+            }
+            "ok" => ok += 1,
+            other => panic!("unexpected outcome {other}"),
+        }
+    }
+    assert!(overloaded > 0, "a burst of 120 never overflowed queues of 2");
+    assert!(ok > 0, "nothing was served");
+    assert!(slowest_refusal < Duration::from_secs(3), "refusals took {slowest_refusal:?}");
+    assert!(mesh.all_alive(), "a process exited");
+}
