@@ -9,21 +9,29 @@
 //! after faer's AVX-512 products, glibc's SSE-encoded routines pay a state-transition penalty
 //! that made them about 100× slower here, and attention and GELU sit between products.
 
+use rayon::prelude::*;
+
+/// Elementwise work is split over the rayon pool in chunks of this many values: the MLP
+/// activations of a 1.7B replan are tens of millions of transcendentals.
+const CHUNK: usize = 1 << 14;
+
+fn par_map(x: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
+    x.par_chunks_mut(CHUNK).for_each(|chunk| {
+        for v in chunk {
+            *v = f(*v);
+        }
+    });
+}
+
 /// GELU with the tanh approximation, in place.
 pub fn gelu_tanh(x: &mut [f32]) {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-    for v in x {
-        let u = *v;
-        *v = 0.5 * u * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)));
-    }
+    par_map(x, |u| 0.5 * u * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u))));
 }
 
 /// GELU with the exact error function, in place.
 pub fn gelu_erf(x: &mut [f32]) {
-    for v in x {
-        let u = *v;
-        *v = 0.5 * u * (1.0 + libm::erff(u * std::f32::consts::FRAC_1_SQRT_2));
-    }
+    par_map(x, |u| 0.5 * u * (1.0 + libm::erff(u * std::f32::consts::FRAC_1_SQRT_2)));
 }
 
 /// `x · sigmoid(x)`.
@@ -34,11 +42,18 @@ pub fn silu(x: f32) -> f32 {
 /// SwiGLU on a fused `[rows, 2·hidden]` matrix: returns `[rows, hidden]` with
 /// `silu(gate) ⊙ value`, gate = first half of each row.
 pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(fused.len() / 2);
-    for row in fused.chunks_exact(2 * hidden) {
-        let (gate, value) = row.split_at(hidden);
-        out.extend(gate.iter().zip(value).map(|(&g, &v)| silu(g) * v));
+    let mut out = vec![0.0; fused.len() / 2];
+    if hidden == 0 {
+        return out;
     }
+    out.par_chunks_mut(hidden)
+        .zip(fused.par_chunks_exact(2 * hidden))
+        .for_each(|(out_row, row)| {
+            let (gate, value) = row.split_at(hidden);
+            for ((o, &g), &v) in out_row.iter_mut().zip(gate).zip(value) {
+                *o = silu(g) * v;
+            }
+        });
     out
 }
 

@@ -6,6 +6,8 @@
 //! for any width. `eps` always comes from the config (`ln_eps`, `norm_eps`): the golden fixtures
 //! show that the ViT's 1e-6 versus the LLM's 1e-5 matters.
 
+use rayon::prelude::*;
+
 use crate::weights::Weights;
 use crate::Result;
 
@@ -51,7 +53,7 @@ impl LayerNorm {
         if dim == 0 {
             return;
         }
-        for (row, out_row) in x.chunks_exact(dim).zip(out.chunks_exact_mut(dim)) {
+        out.par_chunks_exact_mut(dim).zip(x.par_chunks_exact(dim)).for_each(|(out_row, row)| {
             let mean = row.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
             let var = row
                 .iter()
@@ -66,7 +68,7 @@ impl LayerNorm {
                 let normed = ((v as f64 - mean) * inv) as f32;
                 *y = normed * self.weight[i] + self.bias[i];
             }
-        }
+        });
     }
 }
 
