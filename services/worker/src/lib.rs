@@ -1,6 +1,7 @@
-//! vla-mesh stage workers: one Foundry-VLA stage (vision, llm or flow) served as a Zenoh
-//! queryable, runnable as its own process with any number of replicas (DESIGN.md §3, "The mesh";
-//! the stage contracts of notes/mesh.md).
+//! vla-mesh stage workers: one model stage (Foundry-VLA's vision, llm or flow, or the whole VAT
+//! model as the single `vat` stage) served as a Zenoh queryable, runnable as its own process with
+//! any number of replicas (DESIGN.md §3, "The mesh"; the stage contracts of notes/mesh.md and
+//! [`stages`]).
 //!
 //! A worker loads only its own stage's weights from a model folder, declares
 //!
@@ -56,8 +57,8 @@
 //!
 //! # Modules
 //!
-//! - [`stages`]: the [`stages::Stage`] trait and its implementations (vision, llm, flow); adding a
-//!   stage is one file there plus one line in [`start`].
+//! - [`stages`]: the [`stages::Stage`] trait and its implementations (vision, llm, flow, vat);
+//!   adding a stage is one file there plus one line in [`start`].
 //! - `worker` owns the Zenoh side: the queryables, the liveliness token, the serving loop.
 //! - `batch` is the bounded queue between Zenoh's callback and the serving loop.
 //! - `process` turns one request frame into one reply frame (no Zenoh, no async).
@@ -96,7 +97,9 @@ pub struct WorkerConfig {
     pub fleet: String,
     /// The stage this worker runs.
     pub stage: Stage,
-    /// Model folder: `config.yaml`, `vlm_config_model.yaml`, `model.safetensors`.
+    /// Model folder: Foundry-VLA's `config.yaml`, `vlm_config_model.yaml`, `model.safetensors`,
+    /// or VAT's `config.json`, `model.safetensors`, `dataset_statistics.json` and optional
+    /// `eval_config.yaml`.
     pub model_dir: PathBuf,
     /// Model id in key expressions (default: the model folder's file name).
     pub model_id: String,
@@ -201,7 +204,7 @@ pub async fn start(
         Stage::Vision => worker::start::<stages::vision::Vision>(session, config).await,
         Stage::Llm => worker::start::<stages::llm::Llm>(session, config).await,
         Stage::Flow => worker::start::<stages::flow::Flow>(session, config).await,
-        Stage::Vat => Err(WorkerError::UnsupportedStage { stage: Stage::Vat }),
+        Stage::Vat => worker::start::<stages::vat::Vat>(session, config).await,
     }
 }
 
@@ -325,6 +328,17 @@ pub enum WorkerError {
         /// The names the stage takes.
         accepted: &'static str,
     },
+    /// An item's field (not a tensor) is missing or wrong, e.g. a VAT task id out of range or
+    /// an unknown instruction.
+    #[error("item {item}: {field}: {message}")]
+    InvalidField {
+        /// Index of the item in the batch.
+        item: usize,
+        /// The `BatchItem` field.
+        field: &'static str,
+        /// What is wrong with it, with the value given and the range accepted.
+        message: String,
+    },
     /// The runtime refused or failed a computation.
     #[error("{stage} compute{}: {source}", item.map(|i| format!(" of item {i}")).unwrap_or_default())]
     Compute {
@@ -376,6 +390,7 @@ impl WorkerError {
             | WorkerError::BatchTooLarge { .. }
             | WorkerError::ItemTensorNames { .. }
             | WorkerError::InvalidTensor { .. }
+            | WorkerError::InvalidField { .. }
             | WorkerError::UnexpectedTensor { .. } => ErrorCode::InvalidRequest,
             WorkerError::Compute {
                 source: RuntimeError::InvalidInput { .. },

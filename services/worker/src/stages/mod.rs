@@ -13,14 +13,16 @@
 //! | [`vision`] | `images` `[N, 3, H, W]` | `image_tokens` `[N · tokens_per_image, llm_dim]` |
 //! | [`llm`] | `input_ids` `[L]`, `image_tokens` `[<image> ids, llm_dim]` | `conditioning` `[k · llm_dim]` |
 //! | [`flow`] | `conditioning`, `proprio`, `past_actions`, `past_mask`?, `noise`? | `actions` `[T, A]` |
+//! | [`vat`] | `images` `[cameras, 3, S, S]` + the item's `task_id` or `instruction` | `actions` `[chunk, 7]`, un-normalised |
 //!
-//! Adding a stage (VAT) is a file here implementing [`Stage`] plus one arm in [`crate::start`].
+//! Adding a stage is a file here implementing [`Stage`] plus one arm in [`crate::start`].
 //! Shared here: [`ItemTensors`] (take-by-name with a leftover check), the shape and finiteness
 //! checks, [`compute_isolated`] (recompute one by one when a batch fails, so a bad item never
 //! fails its neighbours) and [`weights_fingerprint`].
 
 pub mod flow;
 pub mod llm;
+pub mod vat;
 pub mod vision;
 
 use std::fs::File;
