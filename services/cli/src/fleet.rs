@@ -229,3 +229,33 @@ pub async fn run_fleet(
     total.elapsed = start.elapsed();
     Ok(total)
 }
+
+/// The in-process model inputs of a fleet request (the same numbers the mesh computes with).
+pub fn sample_inputs(
+    cfg: &FoundryVlaConfig,
+    req: &RobotRequest,
+) -> Result<vla_runtime::models::foundry_vla::SampleInputs> {
+    let find = |name: &str| {
+        req.tensors
+            .iter()
+            .find(|t| t.name == name)
+            .ok_or_else(|| anyhow::anyhow!("request has no `{name}`"))
+    };
+    let (t, a) = (cfg.horizon(), cfg.action_dim);
+    let images = find(names::IMAGES)?;
+    let past = find(names::PAST_ACTIONS)?.to_f32()?;
+    let mut actions = vec![0.0; t * a];
+    actions[..past.len()].copy_from_slice(&past);
+    let seed = req.request.noise_seed.unwrap_or(0);
+    Ok(vla_runtime::models::foundry_vla::SampleInputs {
+        input_ids: find(names::INPUT_IDS)?.to_i64()?,
+        pixel_values: images.to_f32()?,
+        image_count: images.shape[0],
+        image_height: images.shape[2],
+        image_width: images.shape[3],
+        proprio: find(names::PROPRIO)?.to_f32()?,
+        actions,
+        past_mask: (0..t).map(|i| i < cfg.past).collect(),
+        noise: vla_runtime::noise::gaussian_noise(seed, t * a),
+    })
+}

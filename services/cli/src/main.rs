@@ -33,6 +33,8 @@ enum Command {
     Infer(commands::infer::Args),
     /// Benchmark the model's stages against a plain faer GEMM of the same shapes.
     Bench(commands::bench::Args),
+    /// Benchmark the mesh: overhead over the in-process pipeline, flow batching, router saturation.
+    BenchMesh(commands::bench_mesh::Args),
     /// Run one mesh process: a stage worker or the router.
     Serve(commands::serve::Args),
     /// Run the embedded default mesh (router + one worker per stage) on a built-in tiny model.
@@ -55,6 +57,7 @@ fn main() -> ExitCode {
         Command::InitModel(args) => commands::init_model::run(args),
         Command::Infer(args) => commands::infer::run(args),
         Command::Bench(args) => commands::bench::run(args),
+        Command::BenchMesh(args) => commands::bench_mesh::run(args),
         Command::Serve(args) => commands::serve::run(args),
         Command::Up(args) => commands::up::run(args),
         Command::Robots(args) => commands::robots::run(args),

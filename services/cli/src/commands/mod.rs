@@ -1,6 +1,7 @@
 //! One module per subcommand; each has an `Args` (clap) and a `run`.
 
 pub mod bench;
+pub mod bench_mesh;
 pub mod convert;
 pub mod infer;
 pub mod init_model;

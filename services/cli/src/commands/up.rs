@@ -75,6 +75,84 @@ pub fn embedded_model() -> Result<PathBuf> {
     }
 }
 
+/// A running embedded mesh: router and one worker per stage, each on its own session.
+pub struct EmbeddedMesh {
+    /// The router.
+    pub router: vla_router::RouterHandle,
+    /// The workers.
+    pub workers: Vec<vla_worker::WorkerHandle>,
+    /// Where the router listens.
+    pub endpoints: Vec<String>,
+}
+
+impl EmbeddedMesh {
+    /// Starts the mesh for model `model` in `dir` and waits until the router sees every stage.
+    pub async fn start(
+        dir: &Path,
+        model: &str,
+        mesh: &MeshArgs,
+        max_batch: usize,
+        max_queue_delay: Duration,
+    ) -> Result<EmbeddedMesh> {
+        let endpoints = mesh.listen_endpoints(Role::Hub)?;
+        let router_session = mesh.listening_on(endpoints.clone()).open(Role::Hub).await?;
+        let mut router_config = RouterConfig::new(vec![ServedModel {
+            id: model.to_owned(),
+            dir: dir.to_owned(),
+        }]);
+        router_config.fleet = mesh.fleet.clone();
+        router_config.max_batch = max_batch;
+        router_config.max_queue_delay = max_queue_delay;
+        let router = vla_router::start(router_session, router_config).await?;
+        let member = MeshArgs {
+            connect: endpoints.clone(),
+            listen: vec![],
+            ..mesh.clone()
+        };
+        let mut workers = Vec::new();
+        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
+            let mut config = WorkerConfig::new(stage, dir);
+            config.fleet = mesh.fleet.clone();
+            config.model_id = model.to_owned();
+            let session = member.open(Role::Member).await?;
+            workers.push(vla_worker::start(session, config).await?);
+        }
+        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
+            tokio::time::timeout(
+                Duration::from_secs(30),
+                router.wait_for_replicas(model, stage, 1),
+            )
+            .await
+            .map_err(|_| anyhow!("the {} worker did not appear within 30 s", stage.as_str()))?;
+        }
+        Ok(EmbeddedMesh {
+            router,
+            workers,
+            endpoints,
+        })
+    }
+
+    /// A client session connected to the router.
+    pub async fn client(&self, mesh: &MeshArgs) -> Result<zenoh::Session> {
+        MeshArgs {
+            connect: self.endpoints.clone(),
+            listen: vec![],
+            ..mesh.clone()
+        }
+        .open(Role::Client)
+        .await
+    }
+
+    /// Stops the workers, then the router.
+    pub async fn stop(self) -> Result<()> {
+        for worker in self.workers {
+            worker.stop().await?;
+        }
+        self.router.shutdown().await?;
+        Ok(())
+    }
+}
+
 /// Runs the embedded mesh.
 pub fn run(args: Args) -> Result<ExitCode> {
     let dir = match &args.model {
@@ -85,39 +163,16 @@ pub fn run(args: Args) -> Result<ExitCode> {
         FoundryVlaConfig::from_dir(&dir).with_context(|| format!("reading {}", dir.display()))?;
     let model = folder_id(&dir);
     super::serve::runtime()?.block_on(async move {
-        let endpoints = args.mesh.listen_endpoints(Role::Hub)?;
-        let router_session = args.mesh.listening_on(endpoints.clone()).open(Role::Hub).await?;
-        let mut router_config = RouterConfig::new(vec![ServedModel { id: model.clone(), dir: dir.clone() }]);
-        router_config.fleet = args.mesh.fleet.clone();
-        router_config.max_batch = args.max_batch;
-        router_config.max_queue_delay = Duration::from_millis(args.max_queue_delay_ms);
-        let router = vla_router::start(router_session, router_config).await?;
-        let member = MeshArgs {
-            connect: endpoints.clone(),
-            listen: vec![],
-            ..args.mesh.clone()
-        };
-        let mut workers = Vec::new();
-        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
-            let mut config = WorkerConfig::new(stage, &dir);
-            config.fleet = args.mesh.fleet.clone();
-            config.model_id = model.clone();
-            let session = member.open(Role::Member).await?;
-            workers.push(vla_worker::start(session, config).await?);
-        }
-        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
-            tokio::time::timeout(Duration::from_secs(30), router.wait_for_replicas(&model, stage, 1))
-                .await
-                .map_err(|_| anyhow!("the {} worker did not appear within 30 s", stage.as_str()))?;
-        }
+        let delay = Duration::from_millis(args.max_queue_delay_ms);
+        let mesh = EmbeddedMesh::start(&dir, &model, &args.mesh, args.max_batch, delay).await?;
+        let endpoints = mesh.endpoints.clone();
         println!("vla-mesh up: serving model `{model}` from {}", dir.display());
         println!("  router endpoint: {}", endpoints.join(" "));
         println!("  send requests to: {}", keys::infer(&args.mesh.fleet, &model)?);
         println!("  metrics: not exported yet (see the operations issue)");
         let code = match args.robots {
             Some(robots) => {
-                let client = MeshArgs { connect: endpoints.clone(), listen: vec![], ..args.mesh.clone() };
-                let session = client.open(Role::Client).await?;
+                let session = mesh.client(&args.mesh).await?;
                 let plan = FleetPlan {
                     fleet: args.mesh.fleet.clone(),
                     model: model.clone(),
@@ -135,10 +190,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
                 ExitCode::SUCCESS
             }
         };
-        for worker in workers {
-            worker.stop().await?;
-        }
-        router.shutdown().await?;
+        mesh.stop().await?;
         Ok(code)
     })
 }
