@@ -59,6 +59,16 @@ pub enum RuntimeError {
         /// The dtype found.
         dtype: String,
     },
+    /// A bf16 kernel refused a weight (a dimension past its limits) or cannot run on this
+    /// machine.
+    #[error("tensor `{key}`: {source}")]
+    Kernel {
+        /// Full key of the weight being packed, or the layer being run.
+        key: String,
+        /// The kernel crate's reason.
+        #[source]
+        source: vla_kernels::KernelError,
+    },
     /// A config file could not be parsed at all.
     #[error("{path}: {message}")]
     ConfigParse {

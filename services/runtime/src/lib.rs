@@ -1,4 +1,5 @@
-//! The vla-mesh model runtime: the forward passes of the served policies, on faer, in f32.
+//! The vla-mesh model runtime: the forward passes of the served policies, on faer, in f32, or
+//! with bf16 products ([`Precision::Bf16`]) on `vla_kernels`.
 //!
 //! This crate owns the model math and nothing else: it never opens a socket, never speaks Zenoh
 //! and never sees a robot. The stage workers call into it; the router never does.
@@ -7,7 +8,9 @@
 //!   embedding, bilinear resize, pixel shuffle), each with its formula and shapes.
 //! - [`models::foundry_vla`]: TRI's Foundry-VLA (ViT → pixel shuffle → projector → causal LLM →
 //!   flow-matching action head), split into the three stages the mesh serves separately.
-//! - [`weights`]: memory-mapped safetensors with vla_foundry's own key names.
+//! - [`weights`]: memory-mapped safetensors with vla_foundry's own key names; a view carries the
+//!   [`Precision`] its layers are loaded in.
+//! - [`precision`]: [`Precision`], the bf16 kernel choice ([`bf16_kernel`], [`kernel_report`]).
 //! - [`trace`]: optional capture of every intermediate under the golden fixtures' names.
 //!
 //! Weights are immutable after loading: every `forward` takes `&self`, and per-request state
@@ -19,10 +22,12 @@ pub mod error;
 pub mod layers;
 pub mod models;
 pub mod noise;
+pub mod precision;
 pub mod trace;
 pub mod weights;
 
 pub use error::RuntimeError;
+pub use precision::{available_kernels, bf16_kernel, kernel_report, KernelKind, Precision};
 
 /// Result alias used throughout the runtime.
 pub type Result<T> = std::result::Result<T, RuntimeError>;

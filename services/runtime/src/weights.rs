@@ -3,9 +3,21 @@
 //! A [`WeightFile`] maps `model.safetensors` without reading it; [`Weights`] is a view with a key
 //! prefix, so a loader reads `blocks.0.ln1.weight` under `vision_language_backbone._model.vit.`
 //! and the loading code doubles as the weight map. Tensors stored as f32, bf16 or f16 are
-//! converted to f32 at load. Every lookup checks the shape the config implies and names the
-//! full key when it fails, because a wrong checkpoint must be a clear error, not garbage
-//! actions.
+//! converted to f32 by [`Weights::get`]; [`Weights::get_bf16`] reads bf16 tensors as they are
+//! (no f32 round trip) and rounds f32/f16 ones to nearest even. Every lookup checks the shape
+//! the config implies and names the full key when it fails, because a wrong checkpoint must be
+//! a clear error, not garbage actions.
+//!
+//! The view also carries the [`Precision`] the model is being loaded in (and, optionally, the
+//! bf16 kernel to pack for), so every loader keeps its signature and `Linear::load` decides how
+//! to hold its weight from the view alone.
+//!
+//! **Memory.** Pages of a mapped file that a process has read count in its resident set (and
+//! its peak, `VmHWM`) until they are unmapped. Once a tensor of at least [`RELEASE_MIN_BYTES`]
+//! has been copied or packed out of the mapping, its pages are handed back with
+//! `madvise(MADV_DONTNEED)`, so loading a 3.7 GB bf16 checkpoint into 3.7 GB of packed weights
+//! peaks near 3.7 GB rather than twice that. The pages stay in the page cache; reading the
+//! tensor again simply maps them back.
 
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
@@ -14,7 +26,11 @@ use half::{bf16, f16};
 use memmap2::Mmap;
 use safetensors::{Dtype, SafeTensors};
 
+use crate::precision::{bf16_kernel, KernelKind, Precision};
 use crate::{Result, RuntimeError};
+
+/// Tensors at least this large have their mapped pages released once read.
+pub const RELEASE_MIN_BYTES: usize = 1 << 20;
 
 /// A memory-mapped safetensors file.
 pub struct WeightFile {
@@ -40,8 +56,13 @@ impl WeightFile {
         })
     }
 
-    /// Parses the header and returns the root view (empty prefix).
+    /// Parses the header and returns the root view (empty prefix), in f32.
     pub fn weights(&self) -> Result<Weights<'_>> {
+        self.weights_with(Precision::F32)
+    }
+
+    /// Parses the header and returns the root view for loading a model in `precision`.
+    pub fn weights_with(&self, precision: Precision) -> Result<Weights<'_>> {
         let tensors =
             SafeTensors::deserialize(&self.mmap).map_err(|e| RuntimeError::Safetensors {
                 path: self.path.clone(),
@@ -50,15 +71,21 @@ impl WeightFile {
         Ok(Weights {
             tensors: Rc::new(tensors),
             prefix: String::new(),
+            precision,
+            kernel: None,
+            map: Some(&self.mmap),
         })
     }
 }
 
-/// A prefixed view of a checkpoint's tensors.
+/// A prefixed view of a checkpoint's tensors, with the precision the model is loaded in.
 #[derive(Clone)]
 pub struct Weights<'a> {
     tensors: Rc<SafeTensors<'a>>,
     prefix: String,
+    precision: Precision,
+    kernel: Option<KernelKind>,
+    map: Option<&'a Mmap>,
 }
 
 impl<'a> Weights<'a> {
@@ -67,6 +94,48 @@ impl<'a> Weights<'a> {
         Weights {
             tensors: Rc::clone(&self.tensors),
             prefix: format!("{}{}.", self.prefix, segment.as_ref()),
+            precision: self.precision,
+            kernel: self.kernel,
+            map: self.map,
+        }
+    }
+
+    /// The precision loaders build layers for.
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The same view, loading in `precision`.
+    pub fn with_precision(&self, precision: Precision) -> Weights<'a> {
+        Weights {
+            precision,
+            ..self.clone()
+        }
+    }
+
+    /// The same view, packing bf16 layers for `kind` instead of the process default
+    /// ([`bf16_kernel`]). Errors when `kind` cannot run on this machine.
+    pub fn with_kernel(&self, kind: KernelKind) -> Result<Weights<'a>> {
+        if !vla_kernels::available_kernels().contains(&kind) {
+            return Err(RuntimeError::config(
+                "kernel",
+                format!(
+                    "bf16 kernel `{kind}` cannot run on this machine: {}",
+                    vla_kernels::detection_report().replace('\n', "; ")
+                ),
+            ));
+        }
+        Ok(Weights {
+            kernel: Some(kind),
+            ..self.clone()
+        })
+    }
+
+    /// The kernel bf16 layers loaded from this view are packed for.
+    pub fn kernel(&self) -> Result<KernelKind> {
+        match self.kernel {
+            Some(kind) => Ok(kind),
+            None => bf16_kernel(),
         }
     }
 
@@ -90,8 +159,18 @@ impl<'a> Weights<'a> {
         Ok(view.shape().to_vec())
     }
 
-    /// Reads `name` as f32, checking that its shape is `expected`.
-    pub fn get(&self, name: &str, expected: &[usize]) -> Result<Vec<f32>> {
+    /// The stored dtype of `name`.
+    pub fn dtype(&self, name: &str) -> Result<Dtype> {
+        let key = self.key(name);
+        let view = self
+            .tensors
+            .tensor(&key)
+            .map_err(|_| RuntimeError::MissingTensor { key })?;
+        Ok(view.dtype())
+    }
+
+    /// The tensor `name` with its shape checked against `expected`: (full key, dtype, bytes).
+    fn checked(&self, name: &str, expected: &[usize]) -> Result<(String, Dtype, &'a [u8])> {
         let key = self.key(name);
         let view = self
             .tensors
@@ -104,7 +183,78 @@ impl<'a> Weights<'a> {
                 actual: view.shape().to_vec(),
             });
         }
-        to_f32(&key, view.dtype(), view.data())
+        Ok((key, view.dtype(), view.data()))
+    }
+
+    /// Reads `name` as f32, checking that its shape is `expected`.
+    pub fn get(&self, name: &str, expected: &[usize]) -> Result<Vec<f32>> {
+        let (key, dtype, bytes) = self.checked(name, expected)?;
+        let out = to_f32(&key, dtype, bytes);
+        self.release(bytes);
+        out
+    }
+
+    /// Reads `name` as bf16, checking that its shape is `expected`: bf16 tensors are copied as
+    /// stored, f32 and f16 ones rounded to nearest even (bit-identical to torch's cast).
+    pub fn get_bf16(&self, name: &str, expected: &[usize]) -> Result<Vec<bf16>> {
+        self.with_bf16(name, expected, <[bf16]>::to_vec)
+    }
+
+    /// Runs `f` on the bf16 values of `name` (shape checked against `expected`), borrowing them
+    /// straight from the mapping when the file stores bf16 at 2-byte alignment on a
+    /// little-endian machine, else on a converted copy; releases the tensor's pages afterwards.
+    pub(crate) fn with_bf16<R>(
+        &self,
+        name: &str,
+        expected: &[usize],
+        f: impl FnOnce(&[bf16]) -> R,
+    ) -> Result<R> {
+        let (key, dtype, bytes) = self.checked(name, expected)?;
+        let out = match dtype {
+            Dtype::BF16 => match borrow_bf16(bytes) {
+                Some(values) => f(values),
+                None => f(&bytes
+                    .chunks_exact(2)
+                    .map(|c| bf16::from_le_bytes([c[0], c[1]]))
+                    .collect::<Vec<_>>()),
+            },
+            Dtype::F32 | Dtype::F16 => {
+                let wide = to_f32(&key, dtype, bytes)?;
+                f(&wide.iter().map(|&x| bf16::from_f32(x)).collect::<Vec<_>>())
+            }
+            other => {
+                return Err(RuntimeError::UnsupportedDtype {
+                    key,
+                    dtype: format!("{other:?}"),
+                })
+            }
+        };
+        self.release(bytes);
+        Ok(out)
+    }
+
+    /// Hands the mapped pages under `bytes` back to the kernel when they are worth a system call.
+    fn release(&self, bytes: &[u8]) {
+        let Some(map) = self.map else { return };
+        if bytes.len() < RELEASE_MIN_BYTES {
+            return;
+        }
+        let offset = (bytes.as_ptr() as usize).wrapping_sub(map.as_ptr() as usize);
+        if offset > map.len() || bytes.len() > map.len() - offset {
+            return;
+        }
+        #[cfg(unix)]
+        {
+            // SAFETY: `map` is a read-only shared mapping of a file. MADV_DONTNEED on such a
+            // mapping only drops this process's page-table entries; the next access maps the
+            // file's pages again, so every live borrow of the mapping keeps reading the same
+            // bytes (the assumption of mapping the file at all: nobody rewrites it meanwhile).
+            // memmap2 rounds the start down to a page; neighbouring tensors that share those
+            // pages are re-read on demand the same way. Failure only means the pages stay.
+            let _ = unsafe {
+                map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, bytes.len())
+            };
+        }
     }
 
     /// Reads `name` as f32 with whatever shape it has.
@@ -150,6 +300,18 @@ impl<'a> Weights<'a> {
             .map(str::to_owned)
             .collect()
     }
+}
+
+/// The stored bytes as bf16 values without a copy, when their address is 2-byte aligned and the
+/// machine is little-endian (safetensors is little-endian).
+fn borrow_bf16(bytes: &[u8]) -> Option<&[bf16]> {
+    if cfg!(target_endian = "big") {
+        return None;
+    }
+    // SAFETY: bf16 is a `repr(transparent)` u16, for which every bit pattern is valid; align_to
+    // only yields the correctly aligned middle part of the slice.
+    let (head, mid, tail) = unsafe { bytes.align_to::<bf16>() };
+    (head.is_empty() && tail.is_empty()).then_some(mid)
 }
 
 fn to_f32(key: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
@@ -289,6 +451,38 @@ mod tests {
             view.get("bias", &[3]),
             Err(RuntimeError::MissingTensor { key }) if key == "a.b.bias"
         ));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn bf16_reads_keep_stored_bits_round_f32_to_nearest_even_and_survive_page_release() {
+        let dir = std::env::temp_dir().join(format!("vla-weights-bf16-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // Large enough (2 MiB in f32) that reading it releases its pages.
+        let n = RELEASE_MIN_BYTES / 2;
+        let values: Vec<f32> = (0..n).map(|i| (i as f32 * 0.618_034).sin() * 3.0).collect();
+        let rounded: Vec<bf16> = values.iter().map(|&x| bf16::from_f32(x)).collect();
+        for store in [StoreAs::F32, StoreAs::Bf16] {
+            let path = dir.join(format!("{store:?}.safetensors"));
+            let tensors = vec![NamedTensor::f32("w", vec![n], values.clone())];
+            write_safetensors(&path, &tensors, store).unwrap();
+            let file = WeightFile::open(&path).unwrap();
+            let root = file.weights_with(Precision::Bf16).unwrap();
+            assert_eq!(root.precision(), Precision::Bf16);
+            assert_eq!(root.pp("x").precision(), Precision::Bf16);
+            for _ in 0..2 {
+                assert_eq!(root.get_bf16("w", &[n]).unwrap(), rounded, "{store:?}");
+            }
+            let wide = root.get("w", &[n]).unwrap();
+            match store {
+                StoreAs::F32 => assert_eq!(wide, values),
+                StoreAs::Bf16 => assert!(wide.iter().zip(&rounded).all(|(a, b)| *a == b.to_f32())),
+            }
+            assert!(matches!(
+                root.get_bf16("w", &[n + 1]),
+                Err(RuntimeError::ShapeMismatch { .. })
+            ));
+        }
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -162,7 +162,7 @@ fn bad_requests_get_errors_naming_the_tensor() {
     assert_eq!(input_error(model.generate(&[mask], 8, None)).0, "past_mask");
 
     assert_eq!(
-        input_error(model.generate(&[good.clone()], 0, None)).0,
+        input_error(model.generate(std::slice::from_ref(&good), 0, None)).0,
         "flow_steps"
     );
     assert_eq!(input_error(model.generate(&[], 8, None)).0, "batch");

@@ -26,12 +26,16 @@ fn par_map(x: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
 /// GELU with the tanh approximation, in place.
 pub fn gelu_tanh(x: &mut [f32]) {
     const SQRT_2_OVER_PI: f32 = 0.797_884_6;
-    par_map(x, |u| 0.5 * u * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u))));
+    par_map(x, |u| {
+        0.5 * u * (1.0 + libm::tanhf(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)))
+    });
 }
 
 /// GELU with the exact error function, in place.
 pub fn gelu_erf(x: &mut [f32]) {
-    par_map(x, |u| 0.5 * u * (1.0 + libm::erff(u * std::f32::consts::FRAC_1_SQRT_2)));
+    par_map(x, |u| {
+        0.5 * u * (1.0 + libm::erff(u * std::f32::consts::FRAC_1_SQRT_2))
+    });
 }
 
 /// `x · sigmoid(x)`.

@@ -53,22 +53,24 @@ impl LayerNorm {
         if dim == 0 {
             return;
         }
-        out.par_chunks_exact_mut(dim).zip(x.par_chunks_exact(dim)).for_each(|(out_row, row)| {
-            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
-            let var = row
-                .iter()
-                .map(|&v| {
-                    let d = v as f64 - mean;
-                    d * d
-                })
-                .sum::<f64>()
-                / dim as f64;
-            let inv = 1.0 / (var + self.eps).sqrt();
-            for (i, (y, &v)) in out_row.iter_mut().zip(row).enumerate() {
-                let normed = ((v as f64 - mean) * inv) as f32;
-                *y = normed * self.weight[i] + self.bias[i];
-            }
-        });
+        out.par_chunks_exact_mut(dim)
+            .zip(x.par_chunks_exact(dim))
+            .for_each(|(out_row, row)| {
+                let mean = row.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
+                let var = row
+                    .iter()
+                    .map(|&v| {
+                        let d = v as f64 - mean;
+                        d * d
+                    })
+                    .sum::<f64>()
+                    / dim as f64;
+                let inv = 1.0 / (var + self.eps).sqrt();
+                for (i, (y, &v)) in out_row.iter_mut().zip(row).enumerate() {
+                    let normed = ((v as f64 - mean) * inv) as f32;
+                    *y = normed * self.weight[i] + self.bias[i];
+                }
+            });
     }
 }
 

@@ -1,13 +1,29 @@
-//! Linear layers: `y = x · Wᵀ + b`, with the product done by faer.
+//! Linear layers: `y = x · Wᵀ + b`, with the product done by faer (f32) or a bf16 kernel.
 //!
 //! Shapes: `x` is `[rows, in]`, `W` is `[out, in]` (PyTorch's `nn.Linear` layout, as stored in
-//! the checkpoint), `b` is `[out]`, `y` is `[rows, out]`. faer reads `W` transposed in place
-//! through strides, so weights are used exactly as loaded.
+//! the checkpoint), `b` is `[out]`, `y` is `[rows, out]`.
+//!
+//! - **f32** ([`Precision::F32`]): faer reads `W` transposed in place through strides, so
+//!   weights are used exactly as loaded.
+//! - **bf16** ([`Precision::Bf16`], spec foundry-vla.md §"Precision"): `W` is packed once at
+//!   load into a [`PackedWeight`] (2 bytes per weight; bf16 checkpoints are packed straight from
+//!   the mapping, f32 ones rounded to nearest even) and the product is
+//!   `bf16(x) · bf16(W)ᵀ` with f32 accumulation ([`vla_kernels::matmul_bf16`]); the bias stays
+//!   f32 and is added in f32. The f32 weight is not kept.
+//!
+//! Both paths compute each output row independently of the other rows (see
+//! [`matmul_transposed`]; the bf16 kernels block and thread over rows and columns but never
+//! change one element's summation order with `m`), so batching never changes a result.
+
+use std::sync::Arc;
 
 use faer::{Accum, MatMut, MatRef, Par};
+use safetensors::Dtype;
+use vla_kernels::{matmul_bf16, PackedWeight};
 
+use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
-use crate::Result;
+use crate::{Result, RuntimeError};
 
 /// Below this many multiply-adds a product runs on the calling thread: splitting tiny products
 /// over the rayon pool costs more than it saves.
@@ -71,19 +87,67 @@ pub fn matmul_transposed(
     faer::linalg::matmul::matmul(dst, accum, lhs, rhs, 1.0f32, par);
 }
 
+/// How a Linear holds its weight.
+#[derive(Clone, Debug)]
+enum Weight {
+    /// `[out, in]` as loaded.
+    F32(Vec<f32>),
+    /// Packed once for a bf16 kernel; shared by clones of the model.
+    Bf16(Arc<PackedWeight>),
+}
+
 /// A fully connected layer with optional bias.
 #[derive(Clone, Debug)]
 pub struct Linear {
-    weight: Vec<f32>,
+    weight: Weight,
     bias: Option<Vec<f32>>,
     in_features: usize,
     out_features: usize,
 }
 
 impl Linear {
-    /// Loads `weight` `[out, in]` (and `bias` `[out]` when `bias` is true) from `vb`.
+    /// Loads `weight` `[out, in]` (and `bias` `[out]` when `bias` is true) from `vb`, in the
+    /// view's precision.
     pub fn load(vb: &Weights, in_features: usize, out_features: usize, bias: bool) -> Result<Self> {
-        let weight = vb.get("weight", &[out_features, in_features])?;
+        Self::load_shaped(
+            vb,
+            &[out_features, in_features],
+            in_features,
+            out_features,
+            bias,
+        )
+    }
+
+    /// Like [`load`](Self::load) for a weight stored with another shape of the same
+    /// `out × in` values (a convolution's `[out, c, p, p]`).
+    pub(crate) fn load_shaped(
+        vb: &Weights,
+        shape: &[usize],
+        in_features: usize,
+        out_features: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        let weight = match vb.precision() {
+            Precision::F32 => Weight::F32(vb.get("weight", shape)?),
+            Precision::Bf16 => {
+                let kind = vb.kernel()?;
+                let key = vb.key("weight");
+                let kernel_err = |source| RuntimeError::Kernel {
+                    key: key.clone(),
+                    source,
+                };
+                let packed = if vb.dtype("weight")? == Dtype::BF16 {
+                    vb.with_bf16("weight", shape, |w| {
+                        PackedWeight::from_bf16(w, out_features, in_features, kind)
+                    })?
+                } else {
+                    let w = vb.get("weight", shape)?;
+                    PackedWeight::from_f32(&w, out_features, in_features, kind)
+                }
+                .map_err(kernel_err)?;
+                Weight::Bf16(Arc::new(packed))
+            }
+        };
         let bias = if bias {
             Some(vb.get("bias", &[out_features])?)
         } else {
@@ -97,7 +161,7 @@ impl Linear {
         })
     }
 
-    /// Builds a layer from values (for tests and random initialisation).
+    /// Builds an f32 layer from values (for tests and random initialisation).
     pub fn from_parts(
         weight: Vec<f32>,
         bias: Option<Vec<f32>>,
@@ -106,11 +170,32 @@ impl Linear {
     ) -> Self {
         assert_eq!(weight.len(), in_features * out_features, "weight size");
         Linear {
-            weight,
+            weight: Weight::F32(weight),
             bias,
             in_features,
             out_features,
         }
+    }
+
+    /// The same layer in bf16 for `kind`: the f32 weight rounded to nearest even and packed.
+    /// A layer already in bf16 is re-tagged for `kind` without repacking.
+    pub fn into_bf16(self, kind: KernelKind) -> Result<Self> {
+        let kernel_err = |source| RuntimeError::Kernel {
+            key: format!("Linear({}→{})", self.in_features, self.out_features),
+            source,
+        };
+        let packed = match &self.weight {
+            Weight::F32(w) => PackedWeight::from_f32(w, self.out_features, self.in_features, kind)
+                .map_err(kernel_err)?,
+            Weight::Bf16(p) => {
+                PackedWeight::from_bf16(&p.to_bf16(), self.out_features, self.in_features, kind)
+                    .map_err(kernel_err)?
+            }
+        };
+        Ok(Linear {
+            weight: Weight::Bf16(Arc::new(packed)),
+            ..self
+        })
     }
 
     /// Input width.
@@ -123,6 +208,31 @@ impl Linear {
         self.out_features
     }
 
+    /// The precision the product runs in.
+    pub fn precision(&self) -> Precision {
+        match self.weight {
+            Weight::F32(_) => Precision::F32,
+            Weight::Bf16(_) => Precision::Bf16,
+        }
+    }
+
+    /// The bf16 kernel the product runs on (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        match &self.weight {
+            Weight::F32(_) => None,
+            Weight::Bf16(p) => Some(p.kind()),
+        }
+    }
+
+    /// Bytes held by the weight and bias.
+    pub fn bytes(&self) -> usize {
+        let weight = match &self.weight {
+            Weight::F32(w) => w.len() * 4,
+            Weight::Bf16(p) => p.bytes(),
+        };
+        weight + self.bias.as_ref().map_or(0, |b| b.len() * 4)
+    }
+
     /// `[rows, in] → [rows, out]`.
     pub fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let mut out = vec![0.0; rows * self.out_features];
@@ -130,17 +240,25 @@ impl Linear {
         out
     }
 
-    /// Like [`forward`](Self::forward), writing into `out` (`[rows, out]`).
+    /// Like [`forward`](Self::forward), writing into `out` (`[rows, out]`). `x` must hold
+    /// `rows × in` values and `out` `rows × out`: callers size both from the same `rows`.
     pub fn forward_into(&self, x: &[f32], rows: usize, out: &mut [f32]) {
-        matmul_transposed(
-            x,
-            rows,
-            self.in_features,
-            &self.weight,
-            self.out_features,
-            out,
-            false,
-        );
+        match &self.weight {
+            Weight::F32(w) => {
+                matmul_transposed(x, rows, self.in_features, w, self.out_features, out, false)
+            }
+            Weight::Bf16(packed) => {
+                if let Err(e) = matmul_bf16(x, rows, packed, out, false) {
+                    // Only a violated length contract (a bug in the caller, which the f32 path's
+                    // faer views would assert on) or an unavailable kernel (ruled out when the
+                    // weight was packed) gets here: make it loud in debug builds and poison the
+                    // output in release ones rather than hand back stale values.
+                    debug_assert!(false, "bf16 Linear({rows}×{}): {e}", self.in_features);
+                    out.fill(f32::NAN);
+                    return;
+                }
+            }
+        }
         if let Some(bias) = &self.bias {
             for row in out.chunks_exact_mut(self.out_features) {
                 for (y, b) in row.iter_mut().zip(bias) {
@@ -221,5 +339,122 @@ mod tests {
     fn zero_width_input_gives_the_bias() {
         let layer = Linear::from_parts(vec![], Some(vec![1.5, -2.0]), 0, 2);
         assert_eq!(layer.forward(&[], 2), vec![1.5, -2.0, 1.5, -2.0]);
+    }
+
+    fn bf16_round(x: f32) -> f64 {
+        half::bf16::from_f32(x).to_f32() as f64
+    }
+
+    fn sample(len: usize, mul: usize, modulo: usize, scale: f32) -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i * mul % modulo) as f32 - (modulo / 2) as f32) / scale)
+            .collect()
+    }
+
+    #[test]
+    fn bf16_layers_multiply_rounded_operands_and_add_the_bias_in_f32_on_every_kernel() {
+        let (rows, inp, out) = (37, 130, 45);
+        let x = sample(rows * inp, 104729, 997, 300.0);
+        let w = sample(out * inp, 7919, 1000, 450.0);
+        let b: Vec<f32> = (0..out).map(|i| i as f32 * 0.37 - 3.0).collect();
+        for kind in crate::precision::available_kernels() {
+            let layer = Linear::from_parts(w.clone(), Some(b.clone()), inp, out)
+                .into_bf16(kind)
+                .unwrap();
+            assert_eq!(
+                (layer.precision(), layer.kernel()),
+                (Precision::Bf16, Some(kind))
+            );
+            let got = layer.forward(&x, rows);
+            for r in 0..rows {
+                for o in 0..out {
+                    let (mut dot, mut bound) = (0.0f64, 0.0f64);
+                    for i in 0..inp {
+                        let p = bf16_round(x[r * inp + i]) * bf16_round(w[o * inp + i]);
+                        dot += p;
+                        bound += p.abs();
+                    }
+                    let want = dot + b[o] as f64;
+                    let g = got[r * out + o] as f64;
+                    assert!(
+                        (g - want).abs() <= 1e-5 * (bound + b[o].abs() as f64) + 1e-30,
+                        "{kind}: row {r} col {o}: {g} vs {want}"
+                    );
+                }
+            }
+            // The bf16 result is not the f32 one: the rounding is really there.
+            let exact = Linear::from_parts(w.clone(), Some(b.clone()), inp, out).forward(&x, rows);
+            assert_ne!(got, exact, "{kind}");
+        }
+    }
+
+    #[test]
+    fn bf16_rows_are_bitwise_independent_of_the_batch_on_every_kernel_and_thread_split() {
+        // 4 threads: 600 rows take the kernels' split over rows, 17 rows their split over
+        // output columns, 1-3 rows the single-thread path.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap();
+        let (inp, out) = (256, 160);
+        let x = sample(600 * inp, 104729, 997, 600.0);
+        let w = sample(out * inp, 7919, 1000, 700.0);
+        for kind in crate::precision::available_kernels() {
+            let layer = Linear::from_parts(w.clone(), None, inp, out)
+                .into_bf16(kind)
+                .unwrap();
+            pool.install(|| {
+                let all = layer.forward(&x, 600);
+                for m in [1, 2, 3, 17] {
+                    assert_eq!(
+                        layer.forward(&x[..m * inp], m),
+                        all[..m * out],
+                        "{kind}: m = {m}"
+                    );
+                }
+                for r in [0, 31, 299, 300, 599] {
+                    assert_eq!(
+                        layer.forward(&x[r * inp..(r + 1) * inp], 1),
+                        all[r * out..(r + 1) * out],
+                        "{kind}: row {r} alone"
+                    );
+                }
+            });
+        }
+    }
+
+    #[test]
+    fn bf16_loads_from_bf16_and_f32_files_pack_the_same_weight() {
+        use crate::weights::{write_safetensors, NamedTensor, StoreAs, WeightFile};
+        let dir = std::env::temp_dir().join(format!("vla-linear-bf16-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (inp, out, rows) = (70, 33, 5);
+        let w = sample(out * inp, 7919, 1000, 450.0);
+        // A bias that bf16 storage does not change, so both files hold the same layer.
+        let b: Vec<f32> = (0..out).map(|i| i as f32 * 0.25 - 4.0).collect();
+        let x = sample(rows * inp, 104729, 997, 300.0);
+        let mut results = Vec::new();
+        for store in [StoreAs::F32, StoreAs::Bf16] {
+            let path = dir.join(format!("{store:?}.safetensors"));
+            let tensors = vec![
+                NamedTensor::f32("fc.weight", vec![out, inp], w.clone()),
+                NamedTensor::f32("fc.bias", vec![out], b.clone()),
+            ];
+            write_safetensors(&path, &tensors, store).unwrap();
+            let file = WeightFile::open(&path).unwrap();
+            let root = file
+                .weights_with(Precision::Bf16)
+                .unwrap()
+                .with_kernel(KernelKind::Portable)
+                .unwrap();
+            let layer = Linear::load(&root.pp("fc"), inp, out, true).unwrap();
+            assert_eq!(layer.kernel(), Some(KernelKind::Portable));
+            results.push(layer.forward(&x, rows));
+            let f32_layer =
+                Linear::load(&file.weights().unwrap().pp("fc"), inp, out, true).unwrap();
+            assert_eq!(f32_layer.precision(), Precision::F32);
+        }
+        assert_eq!(results[0], results[1]);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

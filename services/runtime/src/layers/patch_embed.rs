@@ -4,7 +4,8 @@
 //! multiples of the patch size `p`. Every `p×p` patch becomes one row of `c·p·p` values in the
 //! `(channel, y, x)` order of a Conv2d weight `[dim, c, p, p]`, so the convolution is
 //! `rows · Wᵀ + b`: `[n · (h/p)·(w/p), dim]`, patches row-major over the grid. No padding
-//! ("valid"), which is what a stride-equals-kernel Conv2d does on divisible sizes.
+//! ("valid"), which is what a stride-equals-kernel Conv2d does on divisible sizes. The product
+//! is a [`Linear`], so it runs in the weight view's precision like every other projection.
 
 use super::linear::Linear;
 use crate::weights::Weights;
@@ -19,15 +20,30 @@ pub struct PatchEmbed {
 }
 
 impl PatchEmbed {
-    /// Loads `weight` `[dim, c, p, p]` and `bias` `[dim]` from `vb`.
+    /// Loads `weight` `[dim, c, p, p]` and `bias` `[dim]` from `vb`, in the view's precision
+    /// (the convolution is one of the products torch's autocast runs in bf16).
     pub fn load(vb: &Weights, channels: usize, patch: usize, dim: usize) -> Result<Self> {
-        let weight = vb.get("weight", &[dim, channels, patch, patch])?;
-        let bias = vb.get("bias", &[dim])?;
+        let shape = [dim, channels, patch, patch];
         Ok(PatchEmbed {
-            proj: Linear::from_parts(weight, Some(bias), channels * patch * patch, dim),
+            proj: Linear::load_shaped(vb, &shape, channels * patch * patch, dim, true)?,
             channels,
             patch,
         })
+    }
+
+    /// The precision of the product.
+    pub fn precision(&self) -> crate::precision::Precision {
+        self.proj.precision()
+    }
+
+    /// The bf16 kernel of the product (`None` in f32).
+    pub fn kernel(&self) -> Option<crate::precision::KernelKind> {
+        self.proj.kernel()
+    }
+
+    /// Bytes held by the weight and bias.
+    pub fn bytes(&self) -> usize {
+        self.proj.bytes()
     }
 
     /// `[n, c, h, w] → [n·(h/p)·(w/p), dim]`. `h` and `w` must be multiples of `p`.

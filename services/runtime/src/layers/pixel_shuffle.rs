@@ -17,7 +17,7 @@ pub fn pixel_shuffle(tokens: &[f32], n: usize, dim: usize, factor: usize) -> Res
             format!("pixel shuffle needs a square token grid, got {per_image} tokens per image"),
         ));
     }
-    if factor == 0 || grid % factor != 0 {
+    if factor == 0 || !grid.is_multiple_of(factor) {
         return Err(RuntimeError::config(
             "vit.projector_pixel_shuffle_factor",
             format!("factor {factor} does not divide the {grid}×{grid} patch grid"),

@@ -20,6 +20,7 @@
 //! which is why this stage gains the most from batching (a few dozen tokens per request).
 
 use crate::layers::Linear;
+use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::{Result, RuntimeError};
@@ -82,6 +83,26 @@ impl ActionHead {
             transformer: Transformer::load(&vb.pp("transformer"), &cfg.head)?,
             cfg: cfg.clone(),
         })
+    }
+
+    /// The precision the stage's products run in.
+    pub fn precision(&self) -> Precision {
+        self.output_layer.precision()
+    }
+
+    /// The bf16 kernel in use (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.output_layer.kernel()
+    }
+
+    /// Bytes of weights the stage holds (time table, encoders, transformer, output layer).
+    pub fn weight_bytes(&self) -> usize {
+        self.time_encoding.len() * 4
+            + self.condition_encode.bytes()
+            + self.proprioception_encode.bytes()
+            + self.action_encode.bytes()
+            + self.output_layer.bytes()
+            + self.transformer.weight_bytes()
     }
 
     fn check(&self, index: usize, r: &FlowInput) -> Result<()> {

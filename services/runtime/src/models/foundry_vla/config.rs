@@ -498,13 +498,13 @@ fn resolve_vit(v: &RawVit) -> Result<VitConfig> {
             "a CLS token is not supported",
         ));
     }
-    if v.hidden_dim % v.n_heads != 0 {
+    if !v.hidden_dim.is_multiple_of(v.n_heads) {
         return Err(RuntimeError::config(
             "vit.n_heads",
             format!("{} heads do not divide width {}", v.n_heads, v.hidden_dim),
         ));
     }
-    if v.img_size % v.patch_size != 0 {
+    if !v.img_size.is_multiple_of(v.patch_size) {
         return Err(RuntimeError::config(
             "vit.patch_size",
             format!(
@@ -514,7 +514,7 @@ fn resolve_vit(v: &RawVit) -> Result<VitConfig> {
         ));
     }
     let grid = v.img_size / v.patch_size;
-    if grid % v.projector_pixel_shuffle_factor != 0 {
+    if !grid.is_multiple_of(v.projector_pixel_shuffle_factor) {
         return Err(RuntimeError::config(
             "vit.projector_pixel_shuffle_factor",
             format!(
@@ -576,7 +576,7 @@ fn resolve_transformer(
     positive(&field("hidden_dim"), t.hidden_dim)?;
     positive(&field("n_heads"), t.n_heads)?;
     positive(&field("n_layers"), t.n_layers)?;
-    if t.hidden_dim % t.n_heads != 0 || (t.hidden_dim / t.n_heads) % 2 != 0 {
+    if !t.hidden_dim.is_multiple_of(t.n_heads) || !(t.hidden_dim / t.n_heads).is_multiple_of(2) {
         return Err(RuntimeError::config(
             field("n_heads"),
             format!(

@@ -12,6 +12,8 @@
 //! On the serving path the last layer computes only the action-token query. With a trace it
 //! computes every layer in full, so `llm_layer_outputs` can be compared position by position.
 
+use crate::layers::embedding::Embedding;
+use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::{Result, RuntimeError};
@@ -34,7 +36,7 @@ pub struct PromptInput<'a> {
 /// Token embeddings and the causal LLM.
 #[derive(Clone, Debug)]
 pub struct LanguageModel {
-    embeddings: Vec<f32>,
+    embeddings: Embedding,
     transformer: Transformer,
     vocab_rows: usize,
     image_token_id: i64,
@@ -48,13 +50,28 @@ impl LanguageModel {
         let t = vb.pp("transformer");
         let rows = cfg.llm.vocab_rows;
         Ok(LanguageModel {
-            embeddings: t.pp("embeddings").get("weight", &[rows, cfg.llm.dim])?,
+            embeddings: Embedding::load(&t.pp("embeddings"), "weight", rows, cfg.llm.dim)?,
             transformer: Transformer::load(&t, &cfg.llm)?,
             vocab_rows: rows,
             image_token_id: cfg.image_token_id,
             action_token_id: cfg.action_token_id(),
             cond_layers: cfg.cond_layers,
         })
+    }
+
+    /// The precision the stage's products run in.
+    pub fn precision(&self) -> Precision {
+        self.transformer.precision()
+    }
+
+    /// The bf16 kernel in use (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.transformer.kernel()
+    }
+
+    /// Bytes of weights the stage holds.
+    pub fn weight_bytes(&self) -> usize {
+        self.embeddings.bytes() + self.transformer.weight_bytes()
     }
 
     /// Width of the conditioning vector.
@@ -93,7 +110,7 @@ impl LanguageModel {
             .iter()
             .filter(|&&id| id == self.image_token_id)
             .count();
-        if prompt.image_tokens.len() % d != 0 || placeholders != prompt.image_tokens.len() / d {
+        if !prompt.image_tokens.len().is_multiple_of(d) || placeholders != prompt.image_tokens.len() / d {
             return Err(RuntimeError::input(
                 name,
                 format!(
@@ -126,13 +143,16 @@ impl LanguageModel {
         for (seq, prompt) in ids.iter().zip(prompts) {
             let mut image_rows = prompt.image_tokens.chunks_exact(d);
             for &id in seq {
-                let row = if id == self.image_token_id {
+                if id == self.image_token_id {
                     // Counted in full_ids: there is one image row per placeholder.
-                    image_rows.next().unwrap_or_default()
-                } else {
-                    &self.embeddings[id as usize * d..(id as usize + 1) * d]
-                };
-                x.extend_from_slice(row);
+                    x.extend_from_slice(image_rows.next().unwrap_or_default());
+                } else if !self.embeddings.push_row(id as usize, &mut x) {
+                    // full_ids admits only ids below vocab_rows, the table's row count.
+                    return Err(RuntimeError::input(
+                        "input_ids",
+                        format!("token id {id} has no embedding row"),
+                    ));
+                }
             }
         }
         let b = prompts.len();

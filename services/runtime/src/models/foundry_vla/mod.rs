@@ -25,6 +25,7 @@ pub use config::FoundryVlaConfig;
 pub use llm::{LanguageModel, PromptInput};
 pub use vision::{ImageBatch, VisionEncoder};
 
+use crate::precision::{KernelKind, Precision};
 use crate::trace::Trace;
 use crate::weights::{WeightFile, Weights};
 use crate::{Result, RuntimeError};
@@ -179,15 +180,37 @@ pub enum StageSet {
 }
 
 impl FoundryVla {
-    /// Loads all three stages from a model folder.
+    /// Loads all three stages from a model folder, in f32.
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_with(dir, Precision::F32)
+    }
+
+    /// Loads all three stages from a model folder in `precision` (bf16 layers are packed for
+    /// [`bf16_kernel`](crate::precision::bf16_kernel)).
+    pub fn load_with(dir: &Path, precision: Precision) -> Result<Self> {
         let config = FoundryVlaConfig::from_dir(dir)?;
         let file = WeightFile::open(&weights_path(dir))?;
-        let root = file.weights()?;
+        let root = file.weights_with(precision)?;
         Self::from_weights(config, &root)
     }
 
-    /// Builds all three stages from a checkpoint view.
+    /// The precision the products run in.
+    pub fn precision(&self) -> Precision {
+        self.head.precision()
+    }
+
+    /// The bf16 kernel in use (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.head.kernel()
+    }
+
+    /// Bytes of weights the three stages hold (projections, embedding and time tables; norms
+    /// and RoPE tables, a few MB at most, are not counted).
+    pub fn weight_bytes(&self) -> usize {
+        self.vision.weight_bytes() + self.llm.weight_bytes() + self.head.weight_bytes()
+    }
+
+    /// Builds all three stages from a checkpoint view, in the view's precision.
     pub fn from_weights(config: FoundryVlaConfig, root: &Weights) -> Result<Self> {
         let backbone = root.pp(BACKBONE_PREFIX);
         Ok(FoundryVla {

@@ -15,6 +15,7 @@
 use crate::layers::activation::swiglu;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::{LayerNorm, Linear, Rope};
+use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
 use crate::Result;
 
@@ -101,6 +102,26 @@ impl Transformer {
     /// The geometry.
     pub fn config(&self) -> &TransformerConfig {
         &self.cfg
+    }
+
+    /// The precision the projections run in (that of the view it was loaded from).
+    pub fn precision(&self) -> Precision {
+        self.layers
+            .first()
+            .map_or(Precision::F32, |b| b.in_proj.precision())
+    }
+
+    /// The bf16 kernel of the projections (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.layers.first().and_then(|b| b.in_proj.kernel())
+    }
+
+    /// Bytes held by the projection weights.
+    pub fn weight_bytes(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|b| b.in_proj.bytes() + b.out_proj.bytes() + b.w12.bytes() + b.w3.bytes())
+            .sum()
     }
 
     /// Runs packed sequences `x` (`[Σ seq_lens, dim]`) through every block.

@@ -18,6 +18,7 @@ use crate::layers::patch_embed::PatchEmbed;
 use crate::layers::pixel_shuffle::pixel_shuffle;
 use crate::layers::resize::bilinear_resize;
 use crate::layers::{LayerNorm, Linear};
+use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::{Result, RuntimeError};
@@ -128,6 +129,26 @@ impl VisionEncoder {
     /// The ViT geometry.
     pub fn config(&self) -> &VitConfig {
         &self.cfg
+    }
+
+    /// The precision the stage's products run in.
+    pub fn precision(&self) -> Precision {
+        self.projection.precision()
+    }
+
+    /// The bf16 kernel in use (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.projection.kernel()
+    }
+
+    /// Bytes held by the projection weights (patch embedding, blocks, projector).
+    pub fn weight_bytes(&self) -> usize {
+        let blocks: usize = self
+            .blocks
+            .iter()
+            .map(|b| b.qkv.bytes() + b.out_proj.bytes() + b.fc1.bytes() + b.fc2.bytes())
+            .sum();
+        blocks + self.patch_embedding.bytes() + self.projection.bytes()
     }
 
     /// Checks one request's images and returns them at the ViT's size (`[n, 3, img, img]`).

@@ -383,7 +383,7 @@ impl VatConfig {
                 return Err(RuntimeError::config(f(name), "must be positive, got 0"));
             }
         }
-        if m.embed_dim % m.num_heads != 0 {
+        if !m.embed_dim.is_multiple_of(m.num_heads) {
             return Err(RuntimeError::config(
                 f("num_heads"),
                 format!("{} heads do not divide width {}", m.num_heads, m.embed_dim),
@@ -445,7 +445,7 @@ impl VatConfig {
                 ));
             }
         }
-        if m.img_size % m.patch_size != 0 {
+        if !m.img_size.is_multiple_of(m.patch_size) {
             return Err(RuntimeError::config(
                 f("patch_size"),
                 format!(

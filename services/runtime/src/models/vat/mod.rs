@@ -48,6 +48,7 @@ pub use stats::ActionStatistics;
 pub use tasks::TaskTable;
 
 use crate::layers::patch_embed::PatchEmbed;
+use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
 use crate::weights::{WeightFile, Weights};
 use crate::{Result, RuntimeError};
@@ -114,8 +115,18 @@ impl VatModel {
         Self::load_with(dir, LoadOptions::default())
     }
 
-    /// Loads a model folder: config, weights, `dataset_statistics.json`, the task table.
+    /// Loads a model folder: config, weights, `dataset_statistics.json`, the task table; in f32.
     pub fn load_with(dir: &Path, options: LoadOptions) -> Result<Self> {
+        Self::load_with_precision(dir, options, Precision::F32)
+    }
+
+    /// Like [`load_with`](Self::load_with), with the products in `precision` (bf16 Linear and
+    /// patch-embedding products; norms, attention, FiLM tables and embeddings stay f32).
+    pub fn load_with_precision(
+        dir: &Path,
+        options: LoadOptions,
+        precision: Precision,
+    ) -> Result<Self> {
         let cfg = VatConfig::from_dir(dir)?;
         let stats = ActionStatistics::from_file(
             &statistics_path(dir),
@@ -123,7 +134,7 @@ impl VatModel {
             cfg.head_out,
         )?;
         let file = WeightFile::open(&weights_path(dir))?;
-        let root = file.weights()?;
+        let root = file.weights_with(precision)?;
         let mut model = Self::from_weights(cfg, &root)?.with_statistics(stats)?;
         if options.fold_film {
             model.fold_film();
@@ -215,6 +226,16 @@ impl VatModel {
         self.blocks
             .iter()
             .all(|b| matches!(b.film, block::Film::Table { .. }))
+    }
+
+    /// The precision the products run in.
+    pub fn precision(&self) -> Precision {
+        self.patch_embed.precision()
+    }
+
+    /// The bf16 kernel in use (`None` in f32).
+    pub fn kernel(&self) -> Option<KernelKind> {
+        self.patch_embed.kernel()
     }
 
     /// The resolved config.

@@ -172,7 +172,7 @@ impl ActionStatistics {
     /// `[…, A]` normalised (f32) → `[…, A]` in dataset units (f64).
     pub fn unnormalize(&self, normalized: &[f32]) -> Result<Vec<f64>> {
         let a = self.dim();
-        if a == 0 || normalized.len() % a != 0 {
+        if a == 0 || !normalized.len().is_multiple_of(a) {
             return Err(RuntimeError::input(
                 "normalized_actions",
                 format!("{} values are not rows of {a}", normalized.len()),
@@ -195,7 +195,7 @@ impl ActionStatistics {
 
 /// Un-normalised `[…, A]` → env actions: the last dimension becomes `−sign(2g − 1)`.
 pub fn env_actions(unnormalized: &[f64], action_dim: usize) -> Result<Vec<f64>> {
-    if action_dim == 0 || unnormalized.len() % action_dim != 0 {
+    if action_dim == 0 || !unnormalized.len().is_multiple_of(action_dim) {
         return Err(RuntimeError::input(
             "actions_unnormalized",
             format!("{} values are not rows of {action_dim}", unnormalized.len()),
