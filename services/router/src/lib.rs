@@ -9,6 +9,16 @@
 //! error (`invalid_request`, `unknown_model`, `overloaded`, `unavailable`, `deadline_exceeded`,
 //! `internal`). It computes nothing itself and never opens model weights.
 //!
+//! One router serves any mix of model families side by side, each `--model` folder recognised
+//! by its files ([`model::ModelSpec::from_dir`]) and every family going through the same
+//! admission, batching, deadlines, replica choice and retries:
+//! - **Foundry-VLA**: pipeline `[vision, llm, flow]`; the reply's `actions` `[T, A]` are
+//!   normalised, in the space of the request's `past_actions` (the robot un-normalises).
+//! - **VAT**: pipeline `[vat]` (the whole model in one stage); the request carries `images`
+//!   `[cameras, 3, S, S]` plus a `task_id` or an `instruction`, and the reply's `actions`
+//!   `[chunk, 7]` are **un-normalised** dataset-unit actions, what the authors' `VATModel`
+//!   returns (gripper still ≈0 close / ≈1 open; the LIBERO client applies `−sign(2g − 1)`).
+//!
 //! The parts, in request order:
 //! - [`validation`]: a decoded request → a [`validation::ValidRequest`], checked against the
 //!   served model's [`model::ModelSpec`] (pipeline, stage inputs/outputs, geometry);
@@ -34,7 +44,9 @@
 //!   refuse a request that already passed earlier stages (each stage's queue is bounded on its
 //!   own).
 //! - Noise: a request with neither a `noise` tensor nor a `noise_seed` gets a fresh random seed;
-//!   the flow stage's items always carry the seed.
+//!   the flow stage's items always carry the seed. VAT draws no noise and gets none.
+//! - VAT tasks: an `instruction` is resolved to its id by the router (exact match in the
+//!   suite's table); the id travels in the batch item, and the vat worker checks it again.
 
 #![deny(missing_docs)]
 
@@ -169,9 +181,9 @@ pub enum RouterError {
         id: String,
         /// The folder.
         dir: PathBuf,
-        /// The runtime's reason.
+        /// The runtime's reason (boxed: it is large, and this error is rare).
         #[source]
-        source: vla_runtime::RuntimeError,
+        source: Box<vla_runtime::RuntimeError>,
     },
     /// A model folder is of a family the router cannot serve.
     #[error("model {id:?} at {}: cannot serve it: {reason}", dir.display())]

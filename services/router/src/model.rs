@@ -12,10 +12,17 @@
 //!   `image_tokens` and gives `conditioning` `[k · llm_dim]`; flow takes `conditioning`,
 //!   `proprio`, `past_actions` and the optional `past_mask` and `noise`, draws its noise from the
 //!   item's seed otherwise, and gives `actions` `[T, A]` (mesh.md, "Data flow").
-//! - **VAT** plugs in as another [`ModelFamily`] variant with the one-stage pipeline `[vat]`,
-//!   its own request rules in [`crate::validation`] and its own [`StageSpec`]s. The runtime has
-//!   no VAT config reader yet, so a VAT folder (`config.json`) is refused at start-up with a
-//!   message saying so rather than served half-checked.
+//! - **VAT** (`config.json`, read by [`VatConfig::from_dir`] together with the optional
+//!   `eval_config.yaml` that names the LIBERO suite): pipeline `[vat]`, the whole model as one
+//!   stage. It takes `images` `[cameras, 3, img_size, img_size]` plus the request's task (a
+//!   `task_id`, or an `instruction` the router resolves in the suite's table, see
+//!   [`crate::validation`]) and gives `actions` `[chunk, 7]` f32 **un-normalised**: the
+//!   dataset-unit actions the authors' `VATModel` returns, gripper column still in the dataset
+//!   convention (≈0 close, ≈1 open), so a LIBERO client applies only `−sign(2g − 1)` itself.
+//!   (Foundry-VLA's reply stays normalised, in the space of its request's `past_actions`; a VAT
+//!   robot sends no actions and holds no statistics, so it gets the units it executes.)
+//!
+//! A folder with neither layout is refused at start-up with the reason.
 //!
 //! Every tensor a request carries is consumed by exactly one stage, so the router moves tensors
 //! from the request into the batch instead of copying them, and frees camera images as soon as
@@ -26,6 +33,7 @@ use std::path::Path;
 use vla_mesh_protocol::messages::tensor_names as names;
 use vla_mesh_protocol::{DType, Stage, WireTensor};
 use vla_runtime::models::foundry_vla::FoundryVlaConfig;
+use vla_runtime::models::vat::{TaskTable, VatConfig};
 
 use crate::RouterError;
 
@@ -110,11 +118,49 @@ impl FoundryVlaRules {
     }
 }
 
+/// The VAT geometry and task table requests are validated against (all from `config.json` and
+/// `eval_config.yaml`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct VatRules {
+    /// Cameras per request, in the checkpoint's order (agentview, then wrist).
+    pub cameras: usize,
+    /// The only image side accepted (the reference resizes with PIL, which the mesh cannot
+    /// reproduce, so robots send the model's size).
+    pub img_size: usize,
+    /// Rows of the task embedding: valid task ids are `0..num_tasks`.
+    pub num_tasks: usize,
+    /// Action steps per chunk.
+    pub chunk: usize,
+    /// Action width per step (the head's output, 7).
+    pub action_dim: usize,
+    /// The LIBERO suite of `eval_config.yaml`, when named.
+    pub suite: Option<String>,
+    /// The suite's instruction table, when it has one; without it only task ids are accepted.
+    pub tasks: Option<TaskTable>,
+}
+
+impl VatRules {
+    /// The rules of a resolved config.
+    pub fn from_config(cfg: &VatConfig) -> Self {
+        VatRules {
+            cameras: cfg.cameras,
+            img_size: cfg.img_size,
+            num_tasks: cfg.num_tasks,
+            chunk: cfg.chunk,
+            action_dim: cfg.head_out,
+            suite: cfg.task_suite.clone(),
+            tasks: cfg.task_suite.as_deref().and_then(TaskTable::for_suite),
+        }
+    }
+}
+
 /// The model families the router can serve.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ModelFamily {
     /// TRI's Foundry-VLA: vision → llm → flow.
     FoundryVla(FoundryVlaRules),
+    /// VAT, the Vision Action Transformer: one fused `vat` stage.
+    Vat(VatRules),
 }
 
 /// Everything the router needs to serve one model.
@@ -136,14 +182,19 @@ impl ModelSpec {
                 FoundryVlaConfig::from_dir(dir).map_err(|source| RouterError::ModelConfig {
                     id: id.to_owned(),
                     dir: dir.to_owned(),
-                    source,
+                    source: Box::new(source),
                 })?;
             return Ok(Self::foundry_vla(id, &cfg));
         }
-        let reason = if dir.join("config.json").is_file() {
-            "it looks like a VAT model (config.json), which this router cannot serve yet: the \
-             runtime has no VAT config reader"
-        } else if !dir.is_dir() {
+        if dir.join("config.json").is_file() {
+            let cfg = VatConfig::from_dir(dir).map_err(|source| RouterError::ModelConfig {
+                id: id.to_owned(),
+                dir: dir.to_owned(),
+                source: Box::new(source),
+            })?;
+            return Ok(Self::vat(id, &cfg));
+        }
+        let reason = if !dir.is_dir() {
             "it is not a directory"
         } else {
             "it has neither config.yaml + vlm_config_model.yaml (Foundry-VLA) nor config.json (VAT)"
@@ -202,6 +253,30 @@ impl ModelSpec {
         ModelSpec {
             id: id.to_owned(),
             family: ModelFamily::FoundryVla(rules),
+            stages,
+        }
+    }
+
+    /// The spec of a VAT model with the given config: the one stage `vat`, `images` in,
+    /// un-normalised `actions` `[chunk, 7]` out.
+    pub fn vat(id: &str, cfg: &VatConfig) -> Self {
+        let rules = VatRules::from_config(cfg);
+        let stages = vec![StageSpec {
+            stage: Stage::Vat,
+            inputs: vec![StageInput {
+                name: names::IMAGES,
+                required: true,
+            }],
+            outputs: vec![StageOutput {
+                name: names::ACTIONS,
+                dtype: DType::F32,
+                shape: vec![rules.chunk, rules.action_dim],
+            }],
+            draws_noise: false,
+        }];
+        ModelSpec {
+            id: id.to_owned(),
+            family: ModelFamily::Vat(rules),
             stages,
         }
     }
@@ -287,7 +362,9 @@ pub(crate) mod tests {
     fn foundry_vla_folder_gives_the_three_stage_pipeline_with_its_geometry() {
         let Some(spec) = tiny_spec() else { return };
         assert_eq!(spec.pipeline(), [Stage::Vision, Stage::Llm, Stage::Flow]);
-        let ModelFamily::FoundryVla(rules) = &spec.family;
+        let ModelFamily::FoundryVla(rules) = &spec.family else {
+            panic!("tiny_add_causal is a Foundry-VLA folder: {spec:?}")
+        };
         // tiny_add_causal: 8 images of 56², 4 tokens each, LLM 64 wide, last 4 layers,
         // action 20, proprio 18, past 2 / future 8.
         assert_eq!(
@@ -310,19 +387,72 @@ pub(crate) mod tests {
         assert!(spec.stages[2].draws_noise && !spec.stages[0].draws_noise);
     }
 
+    pub(crate) fn vat_spec() -> Option<ModelSpec> {
+        let dir = golden_dir()?.join("vat_tiny");
+        Some(ModelSpec::from_dir("vat", &dir).expect("vat_tiny config"))
+    }
+
     #[test]
-    fn folders_of_other_families_are_refused_with_the_reason() {
+    fn vat_folder_gives_the_one_stage_pipeline_with_its_geometry_and_task_table() {
+        let Some(spec) = vat_spec() else { return };
+        assert_eq!(spec.pipeline(), [Stage::Vat]);
+        let ModelFamily::Vat(rules) = &spec.family else {
+            panic!("vat_tiny is a VAT folder: {spec:?}")
+        };
+        // vat_tiny: 2 cameras of 224², 30 task rows, chunk 4 × 7, suite libero_spatial.
+        assert_eq!(
+            (rules.cameras, rules.img_size, rules.num_tasks),
+            (2, 224, 30)
+        );
+        assert_eq!((rules.chunk, rules.action_dim), (4, 7));
+        assert_eq!(rules.suite.as_deref(), Some("libero_spatial"));
+        assert_eq!(rules.tasks.as_ref().map(TaskTable::len), Some(10));
+        let stage = &spec.stages[0];
+        assert_eq!(stage.inputs.len(), 1);
+        assert_eq!(stage.inputs[0].name, "images");
+        assert_eq!(stage.outputs[0].shape, [4, 7]);
+        assert!(!stage.draws_noise);
+        assert_eq!(spec.result_tensor(), "actions");
+    }
+
+    #[test]
+    fn folders_of_no_known_family_are_refused_with_the_reason() {
         let Some(golden) = golden_dir() else { return };
-        match ModelSpec::from_dir("vat", &golden.join("vat_tiny")) {
+        match ModelSpec::from_dir("x", &golden.join("no-such-model")) {
             Err(RouterError::UnsupportedModel { reason, .. }) => {
-                assert!(reason.contains("VAT"), "{reason}")
+                assert!(reason.contains("not a directory"), "{reason}")
             }
             other => panic!("expected UnsupportedModel, got {other:?}"),
         }
-        assert!(matches!(
-            ModelSpec::from_dir("x", &golden.join("no-such-model")),
-            Err(RouterError::UnsupportedModel { .. })
-        ));
+        let empty = std::env::temp_dir().join(format!("vla-router-empty-{}", std::process::id()));
+        std::fs::create_dir_all(&empty).unwrap();
+        let result = ModelSpec::from_dir("x", &empty);
+        std::fs::remove_dir_all(&empty).ok();
+        match result {
+            Err(RouterError::UnsupportedModel { reason, .. }) => {
+                assert!(reason.contains("config.json (VAT)"), "{reason}")
+            }
+            other => panic!("expected UnsupportedModel, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_broken_vat_config_is_a_model_config_error_naming_the_field() {
+        let Some(golden) = golden_dir() else { return };
+        let dir = std::env::temp_dir().join(format!("vla-router-badvat-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = std::fs::read_to_string(golden.join("vat_tiny/config.json")).unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        json["model"]["num_cameras"] = serde_json::json!(4);
+        std::fs::write(dir.join("config.json"), json.to_string()).unwrap();
+        let result = ModelSpec::from_dir("bad", &dir);
+        std::fs::remove_dir_all(&dir).ok();
+        match result {
+            Err(err @ RouterError::ModelConfig { .. }) => {
+                assert!(err.to_string().contains("model.num_cameras"), "{err}")
+            }
+            other => panic!("expected ModelConfig, got {other:?}"),
+        }
     }
 
     #[test]

@@ -102,8 +102,10 @@ pub async fn connecting_session(port: u16) -> Session {
 /// The model's geometry, from the golden config.
 pub fn rules(dir: &std::path::Path) -> FoundryVlaRules {
     let spec = ModelSpec::from_dir(MODEL, dir).expect("tiny model config");
-    let ModelFamily::FoundryVla(rules) = spec.family;
-    rules
+    match spec.family {
+        ModelFamily::FoundryVla(rules) => rules,
+        other => panic!("expected a Foundry-VLA folder, got {other:?}"),
+    }
 }
 
 /// A test mesh: a router (listening) and a robot session connected to it.
