@@ -110,7 +110,9 @@ impl LanguageModel {
             .iter()
             .filter(|&&id| id == self.image_token_id)
             .count();
-        if !prompt.image_tokens.len().is_multiple_of(d) || placeholders != prompt.image_tokens.len() / d {
+        if !prompt.image_tokens.len().is_multiple_of(d)
+            || placeholders != prompt.image_tokens.len() / d
+        {
             return Err(RuntimeError::input(
                 name,
                 format!(

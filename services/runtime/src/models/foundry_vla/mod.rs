@@ -10,6 +10,12 @@
 //! holds all three for in-process use (`vla-mesh infer`, tests, the mesh's reference). Shapes
 //! and semantics follow shared/spec/foundry-vla.md §1–2; every size comes from the model
 //! folder's `config.yaml` and `vlm_config_model.yaml` ([`config`]).
+//!
+//! Precision: [`FoundryVla::load`] gives the exact f32 model; [`FoundryVla::load_with`] takes a
+//! [`Precision`] (spec §1.8 "Precision": `amp_bf16`), and the stage loaders read it from their
+//! [`Weights`] view, so a worker loading one stage from `file.weights_with(Precision::Bf16)`
+//! gets bf16 products with unchanged loader signatures. The config's `hparams.precision` (the
+//! training precision) is reported, never acted on: f32 stays the default.
 
 pub mod action_head;
 pub mod config;
