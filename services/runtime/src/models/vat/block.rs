@@ -19,13 +19,12 @@
 //! row-independent, the folded rows are bitwise the ones the MLP gives per request.
 
 use crate::layers::activation::gelu_erf;
-use crate::layers::attention::{RowView, Segment};
+use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::{LayerNorm, Linear};
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::Result;
 
-use super::attend::attend;
 use super::config::VatConfig;
 
 /// fc1 → exact GELU → fc2 (`mlp_act`, `mlp_non_act`).
@@ -208,13 +207,14 @@ impl VatBlock {
                 k_len: p,
             })
             .collect();
-        let vis_attn = attend(
+        let vis_attn = attention(
             view(&qkv, 3 * d, 0),
             view(&qkv, 3 * d, d),
             view(&qkv, 3 * d, 2 * d),
             &cameras,
             heads,
             hd,
+            AttentionMask::Bidirectional,
         );
         let vis_attn = self.proj_non_act.forward(&vis_attn, vis_rows);
 
@@ -228,13 +228,14 @@ impl VatBlock {
                 k_len: nv,
             })
             .collect();
-        let act_attn = attend(
+        let act_attn = attention(
             view(&q, d, 0),
             view(&kv, 2 * d, 0),
             view(&kv, 2 * d, d),
             &samples,
             heads,
             hd,
+            AttentionMask::Bidirectional,
         );
         let act_attn = self.proj_act.forward(&act_attn, act_rows);
         record(&mut trace, |t| {

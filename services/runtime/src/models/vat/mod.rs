@@ -15,7 +15,7 @@
 //! action chunk.
 //!
 //! - [`config`]: `config.json` / `eval_config.yaml` → [`VatConfig`] (spec §1, §12).
-//! - `block`: one block, both streams and FiLM (spec §5); `attend`: its packed attention.
+//! - `block`: one block, both streams and FiLM (spec §5), on the shared packed attention.
 //! - [`head`]: the L1 MLP-ResNet head (spec §6).
 //! - [`stats`]: BOUNDS_Q99 un-normalisation and the LIBERO gripper mapping (spec §9).
 //! - [`tasks`]: the instruction → task id tables (spec §2).
@@ -31,7 +31,6 @@
 //! sample and the cross-attention one per sample, and every product is row-independent, so a
 //! sample's result is bitwise the same whatever it is batched with.
 
-mod attend;
 mod block;
 pub mod config;
 pub mod head;
