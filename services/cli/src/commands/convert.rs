@@ -1,17 +1,30 @@
-//! `vla-mesh convert`: vla_foundry checkpoints (`.pt`) → `model.safetensors`.
+//! `vla-mesh convert`: torch checkpoints (`.pt`) → `model.safetensors`.
 //!
 //! Either one file (`convert CHECKPOINT.pt --output model.safetensors`) or a whole model folder
-//! (`convert --model DIR`), where the checkpoint is picked as the reference server picks it:
-//! `checkpoints/ema_N.pt` when config.yaml has `ema.enabled`, else `checkpoints/checkpoint_N.pt`,
-//! highest N. The top-level key (`state_dict` / `ema_state_dict`) is found automatically and the
-//! `_orig_mod.` / `module.` prefixes are stripped.
+//! (`convert --model DIR`). The folder's layout picks the family:
+//!
+//! - **Foundry-VLA** (a vla_foundry folder with `config.yaml`): the checkpoint is picked as the
+//!   reference server picks it, `checkpoints/ema_N.pt` when config.yaml has `ema.enabled`, else
+//!   `checkpoints/checkpoint_N.pt`, highest N, and written to `DIR/model.safetensors`. The
+//!   top-level key (`state_dict` / `ema_state_dict`) is found automatically and the
+//!   `_orig_mod.` / `module.` prefixes are stripped.
+//! - **VAT** (the authors' checkpoint folder: `vision_backbone--STEP_checkpoint.pt`,
+//!   `action_head--STEP_checkpoint.pt`, `dataset_statistics.json`): both state dicts are merged
+//!   into `model.safetensors` of a servable folder (`--out DIR`, default the checkpoint folder),
+//!   with `config.json` from `--config FILE` or `--preset vat-tiny|vat-libero` (the authors'
+//!   folder has none), and `eval_config.yaml` from `--eval-config FILE` or the preset; see
+//!   [`vat`].
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
-use vla_checkpoint::{read_checkpoint_with_options, write_safetensors_with_progress, ReadOptions};
+use vla_checkpoint::{
+    read_checkpoint_with_options, write_safetensors_with_progress, ReadOptions, StateDict,
+};
 use vla_runtime::models::foundry_vla::config::{read_yaml, RawExperiment};
+
+mod vat;
 
 /// Arguments of `vla-mesh convert`.
 #[derive(clap::Args)]
@@ -21,13 +34,61 @@ pub struct Args {
     /// Where to write the safetensors file (with CHECKPOINT).
     #[arg(long, short)]
     output: Option<PathBuf>,
-    /// A model folder: converts its checkpoints/ into DIR/model.safetensors.
+    /// A model folder: a vla_foundry folder (converts its checkpoints/ into
+    /// DIR/model.safetensors) or the authors' VAT checkpoint folder (merges its
+    /// vision_backbone and action_head files into a servable VAT folder).
     #[arg(long, conflicts_with_all = ["checkpoint", "output"])]
     model: Option<PathBuf>,
+    /// VAT: the folder to write (model.safetensors, config.json, eval_config.yaml,
+    /// dataset_statistics.json); default: the --model folder itself.
+    #[arg(long, requires = "model")]
+    out: Option<PathBuf>,
+    /// VAT: the config.json to use (the layout of golden/vat_tiny), since the authors' folder
+    /// has none.
+    #[arg(long, requires = "model", conflicts_with = "preset")]
+    config: Option<PathBuf>,
+    /// VAT: the eval_config.yaml to use (its task_suite_name picks the instruction table and
+    /// the un-normalisation key).
+    #[arg(long, requires = "model")]
+    eval_config: Option<PathBuf>,
+    /// VAT: write config.json (and eval_config.yaml unless --eval-config) from this preset:
+    /// vat-tiny or vat-libero (the released LIBERO size).
+    #[arg(long, requires = "model")]
+    preset: Option<String>,
+    /// VAT with --preset: the LIBERO suite (libero_spatial, libero_object, libero_goal,
+    /// libero_10); default: the statistics file's single <suite>_no_noops key, else the preset's.
+    #[arg(long, requires = "preset")]
+    suite: Option<String>,
 }
 
 /// Runs the conversion.
 pub fn run(args: Args) -> Result<ExitCode> {
+    if let Some(dir) = args.model.as_deref() {
+        if !dir.join("config.yaml").is_file() && vat::is_vat_checkpoint_dir(dir) {
+            let source = vat::ConfigSource {
+                config: args.config,
+                eval_config: args.eval_config,
+                preset: args.preset,
+                suite: args.suite,
+            };
+            let out = vat::convert(dir, args.out.as_deref(), &source)?;
+            println!("wrote VAT model folder {}", out.display());
+            return Ok(ExitCode::SUCCESS);
+        }
+        let vat_only = [
+            ("--out", args.out.is_some()),
+            ("--config", args.config.is_some()),
+            ("--eval-config", args.eval_config.is_some()),
+            ("--preset", args.preset.is_some()),
+        ];
+        if let Some((flag, _)) = vat_only.iter().find(|(_, given)| *given) {
+            bail!(
+                "{flag} applies to the authors' VAT checkpoint folders only, and {} is not one \
+                 (it has no vision_backbone--STEP_checkpoint.pt)",
+                dir.display()
+            );
+        }
+    }
     let (input, output) = match (args.checkpoint, args.output, args.model) {
         (Some(input), Some(output), None) => (input, output),
         (None, None, Some(dir)) => (
@@ -51,12 +112,17 @@ pub fn convert_file(input: &Path, output: &Path) -> Result<()> {
     let dict = read_checkpoint_with_options(input, &ReadOptions::default(), Some(&mut on_read))
         .with_context(|| format!("reading {}", input.display()))?;
     bar.finish_and_clear();
+    write_with_progress(&dict, output)
+}
+
+/// Writes a state dict as safetensors with a progress bar.
+pub fn write_with_progress(dict: &StateDict, output: &Path) -> Result<()> {
     let bar = super::progress_bar(0, "writing");
     let mut on_write = |done: u64, total: u64| {
         bar.set_length(total);
         bar.set_position(done);
     };
-    write_safetensors_with_progress(output, &dict, None, Some(&mut on_write))
+    write_safetensors_with_progress(output, dict, None, Some(&mut on_write))
         .with_context(|| format!("writing {}", output.display()))?;
     bar.finish_and_clear();
     Ok(())

@@ -1,8 +1,10 @@
-//! `vla-mesh serve vision|llm|flow|router`: one mesh process.
+//! `vla-mesh serve vision|llm|flow|vat|router`: one mesh process.
 //!
 //! A stage worker loads only its own stage's weights and serves batches on its own key until
 //! SIGINT or SIGTERM; the router serves robots for every `--model` it is given. Any number of
-//! each may run, on any machines that reach each other through Zenoh.
+//! each may run, on any machines that reach each other through Zenoh. Foundry-VLA runs as the
+//! three stages vision → llm → flow; VAT runs whole in the one `vat` stage, and the same router
+//! serves both families side by side (the family is read from each `--model` folder).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -30,6 +32,8 @@ enum Serve {
     Llm(WorkerArgs),
     /// The flow stage: conditioning + proprioception + past actions → action chunk.
     Flow(WorkerArgs),
+    /// The whole VAT model as one stage: camera images + task → un-normalised action chunk.
+    Vat(WorkerArgs),
     /// The router: the robots' entry point.
     Router(RouterArgs),
 }
@@ -37,7 +41,8 @@ enum Serve {
 /// Flags of a stage worker.
 #[derive(clap::Args)]
 pub struct WorkerArgs {
-    /// Model folder (config.yaml, vlm_config_model.yaml, model.safetensors).
+    /// Model folder: Foundry-VLA (config.yaml, vlm_config_model.yaml, model.safetensors) or VAT
+    /// (config.json, model.safetensors, dataset_statistics.json, optional eval_config.yaml).
     #[arg(long)]
     pub model: PathBuf,
     /// Model id in key expressions (default: the folder's name).
@@ -84,7 +89,8 @@ impl WorkerArgs {
 /// Flags of the router.
 #[derive(clap::Args)]
 pub struct RouterArgs {
-    /// A model to serve, as DIR or ID=DIR (repeatable). The id defaults to the folder's name.
+    /// A model to serve, as DIR or ID=DIR (repeatable; Foundry-VLA and VAT folders may be mixed).
+    /// The id defaults to the folder's name.
     #[arg(long = "model", required = true)]
     pub models: Vec<String>,
     /// Most requests per stage batch.
@@ -183,6 +189,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
             Serve::Vision(w) => serve_worker(Stage::Vision, w).await?,
             Serve::Llm(w) => serve_worker(Stage::Llm, w).await?,
             Serve::Flow(w) => serve_worker(Stage::Flow, w).await?,
+            Serve::Vat(w) => serve_worker(Stage::Vat, w).await?,
         }
         Ok(ExitCode::SUCCESS)
     })
