@@ -234,3 +234,125 @@ pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "lengths differ");
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
 }
+
+// ---- VAT and multi-model helpers (tests/vat_mesh.rs, tests/vat_convert.rs) ----
+
+/// A router process serving every model folder in `models` (ids: the folders' names).
+pub fn router_models(models: &[&Path], port: u16, extra: &[&str], logs: &Path) -> Proc {
+    let mut args: Vec<String> = vec!["serve".into(), "router".into()];
+    for model in models {
+        args.extend(["--model".into(), model.display().to_string()]);
+    }
+    args.extend(["--listen".into(), format!("tcp/127.0.0.1:{port}")]);
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::start("router", &args, logs)
+}
+
+/// A VAT model folder (the golden vat_tiny geometry, seeded weights) written by
+/// `vla-mesh init-model --preset vat-tiny` (the binary, not the library).
+pub fn vat_tiny_model(root: &Path) -> PathBuf {
+    let dir = root.join("vat_tiny");
+    let status = Command::new(BIN)
+        .args(["init-model", "--preset", "vat-tiny", "--seed", "11", "--out"])
+        .arg(&dir)
+        .stdout(Stdio::null())
+        .status()
+        .expect("run init-model");
+    assert!(status.success(), "init-model --preset vat-tiny failed");
+    dir
+}
+
+/// The shared golden folder (`<repo>/../shared/golden`, or `VLA_GOLDEN_DIR`), or `None` with a
+/// notice when it is absent outside CI; under `CI=true` a missing folder fails the test.
+pub fn golden_dir() -> Option<PathBuf> {
+    let dir = std::env::var_os("VLA_GOLDEN_DIR").map_or_else(
+        || PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/golden"),
+        PathBuf::from,
+    );
+    if dir.is_dir() {
+        return Some(dir);
+    }
+    assert!(std::env::var("CI").as_deref() != Ok("true"), "golden fixtures missing at {}", dir.display());
+    eprintln!("notice: golden fixtures not found at {}; skipping", dir.display());
+    None
+}
+
+/// One VAT robot request and what the in-process model needs to recompute it.
+pub struct VatProbe {
+    pub request: InferRequest,
+    pub tensors: Vec<WireTensor>,
+    /// The pixels as the worker sees them (bf16-rounded when sent as bf16).
+    pub pixels: Vec<f32>,
+    /// The task the request names (by id or by instruction).
+    pub task_id: u32,
+}
+
+/// The VAT request of robot `robot` at tick `tick`: images vary with both; the task is sent as
+/// an id on even ticks and as its libero_spatial instruction on odd ones; odd robots send bf16.
+pub fn vat_probe(cfg: &vla_runtime::models::vat::VatConfig, model: &str, robot: u64, tick: u64, timeout_ms: u32) -> VatProbe {
+    let (c, side) = (cfg.cameras, cfg.img_size);
+    let shape = vec![c, 3, side, side];
+    let values = gaussian_noise(robot * 7919 + tick * 31 + 5, c * 3 * side * side);
+    let images = if robot % 2 == 1 {
+        WireTensor::from_f32_as_bf16(names::IMAGES, shape, &values).unwrap()
+    } else {
+        WireTensor::from_f32(names::IMAGES, shape, &values).unwrap()
+    };
+    let pixels = images.to_f32().unwrap();
+    let table = vla_runtime::models::vat::TaskTable::for_suite("libero_spatial").unwrap();
+    let task_id = ((robot + tick) % table.len() as u64) as u32;
+    let (id, instruction) = if tick % 2 == 0 {
+        (Some(task_id), None)
+    } else {
+        (None, Some(table.instruction(task_id).unwrap().to_owned()))
+    };
+    let request = InferRequest {
+        model: model.to_owned(),
+        robot_id: format!("vat-robot-{robot}"),
+        request_id: (1 << 62) | robot << 32 | tick,
+        timeout_ms,
+        noise_seed: None,
+        task_id: id,
+        instruction,
+    };
+    VatProbe { request, tensors: vec![images], pixels, task_id }
+}
+
+/// What the vat stage answers for a probe: the in-process forward, un-normalised, as f32.
+pub fn vat_reference(model: &vla_runtime::models::vat::VatModel, probe: &VatProbe) -> Vec<f32> {
+    let cfg = model.config();
+    let input = vla_runtime::models::vat::VatInput {
+        pixels: &probe.pixels,
+        cameras: cfg.cameras,
+        height: cfg.img_size,
+        width: cfg.img_size,
+        task_id: probe.task_id,
+    };
+    let normalized = model.forward(&[input], None).unwrap();
+    model.unnormalize(&normalized).unwrap().iter().map(|&v| v as f32).collect()
+}
+
+/// Sends any request; returns the reply (or the transport failure) and the round-trip time.
+pub async fn send_request(
+    session: &zenoh::Session,
+    request: &InferRequest,
+    tensors: &[WireTensor],
+) -> (Result<(InferReply, Vec<WireTensor>), String>, Duration) {
+    let start = Instant::now();
+    let wait = Duration::from_millis(u64::from(request.timeout_ms) + 3000);
+    let result = vla_router::client::infer(session, "default", request, tensors, wait)
+        .await
+        .map_err(|e| e.to_string());
+    (result, start.elapsed())
+}
+
+/// The error code and message of a reply, or `"ok"` / the transport failure.
+pub fn outcome_text(result: &Result<(InferReply, Vec<WireTensor>), String>) -> (String, String) {
+    match result {
+        Ok((reply, _)) => match &reply.result {
+            InferOutcome::Ok { .. } => ("ok".into(), String::new()),
+            InferOutcome::Err(e) => (e.code.as_str().to_owned(), e.message.clone()),
+        },
+        Err(e) => ("transport".into(), e.clone()),
+    }
+}
