@@ -1,9 +1,12 @@
-//! `vla-mesh bench`: per-stage time, GFLOP/s, and the ratio to a plain faer GEMM of the same
-//! shapes timed in the same run, plus peak resident memory.
+//! `vla-mesh bench`: per-stage time, GFLOP/s, and the ratio to a plain GEMM of the same shapes
+//! timed in the same run, plus peak resident memory, in f32 or bf16 (`--precision`).
 //!
-//! Bare times on shared machines mean little, so every stage is reported against faer's own
-//! GEMM on exactly the matrix products that stage performs (same m, k, n, same thread pool),
-//! measured back to back. A ratio near 1 says the stage spends its time in the products; the
+//! Bare times on shared machines mean little, so every stage is reported against a plain GEMM
+//! on exactly the matrix products that stage performs (same m, k, n, same thread pool),
+//! measured back to back: faer's own for `--precision f32`, the runtime's bf16 Linear on the
+//! same kernel for `--precision bf16`. Peak resident memory is read right after the stages ran,
+//! before the baseline matrices are built, so it is the model's (mapped checkpoint pages that
+//! were read count too; the runtime releases them tensor by tensor while loading). A ratio near 1 says the stage spends its time in the products; the
 //! gap is the attention, norms, activations and data movement around them.
 //!
 //! FLOPs are counted analytically from the config (2·m·k·n per product, 4·q·k·d per attention
@@ -16,11 +19,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use faer::{Accum, Mat, Par};
+use vla_runtime::layers::Linear;
 use vla_runtime::models::foundry_vla::init::demo_prompt;
 use vla_runtime::models::foundry_vla::{
     FlowInput, FoundryVla, FoundryVlaConfig, ImageBatch, PromptInput,
 };
 use vla_runtime::noise::gaussian_noise;
+use vla_runtime::{KernelKind, Precision};
 
 /// Arguments of `vla-mesh bench`.
 #[derive(clap::Args)]
@@ -40,6 +45,10 @@ pub struct Args {
     /// Timed repetitions per measurement; the fastest is reported.
     #[arg(long, default_value_t = 2)]
     repeats: usize,
+    /// Arithmetic of the products: `f32` (exact, faer) or `bf16` (bf16 operands, f32
+    /// accumulation, on the best kernel or the one VLA_BF16_KERNEL names).
+    #[arg(long, default_value_t = Precision::F32)]
+    precision: Precision,
 }
 
 /// Products of one stage: `(m, k, n, how many times)`, plus FLOPs outside products.
@@ -123,8 +132,33 @@ fn flow_work(cfg: &FoundryVlaConfig, batch: usize, steps: usize) -> Work {
     w
 }
 
-/// Time of faer's GEMM on the stage's products, fastest of `repeats`.
-fn plain_gemm_seconds(work: &Work, repeats: usize) -> f64 {
+/// Time of a plain GEMM on the stage's products, fastest of `repeats`: faer's in f32, the bf16
+/// Linear on `kernel` otherwise.
+fn plain_gemm_seconds(work: &Work, repeats: usize, kernel: Option<KernelKind>) -> Result<f64> {
+    let Some(kind) = kernel else {
+        return Ok(faer_gemm_seconds(work, repeats));
+    };
+    let mut layers = Vec::with_capacity(work.gemms.len());
+    for &(m, k, n, times) in &work.gemms {
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 7) % 11) as f32 * 0.01).collect();
+        let layer = Linear::from_parts(w, None, k, n)
+            .into_bf16(kind)
+            .context("packing a baseline weight")?;
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 31) % 13) as f32 * 0.01).collect();
+        layers.push((layer, a, vec![0.0f32; m * n], m, times));
+    }
+    Ok(best_of(repeats, || {
+        for (layer, a, out, m, times) in layers.iter_mut() {
+            for _ in 0..*times {
+                layer.forward_into(a, *m, out);
+            }
+        }
+    })
+    .as_secs_f64())
+}
+
+/// Time of faer's f32 GEMM on the stage's products, fastest of `repeats`.
+fn faer_gemm_seconds(work: &Work, repeats: usize) -> f64 {
     let mut mats: Vec<(Mat<f32>, Mat<f32>, Mat<f32>, usize)> = work
         .gemms
         .iter()
@@ -173,8 +207,8 @@ pub fn peak_rss_bytes() -> Option<u64> {
 /// Runs the benchmark and prints the table.
 pub fn run(args: Args) -> Result<ExitCode> {
     let load_start = Instant::now();
-    let model = FoundryVla::load(&args.model)
-        .with_context(|| format!("loading {}", args.model.display()))?;
+    let model = FoundryVla::load_with(&args.model, args.precision)
+        .with_context(|| format!("loading {} in {}", args.model.display(), args.precision))?;
     let load_secs = load_start.elapsed().as_secs_f64();
     let cfg = model.config.clone();
     let (b, n, side) = (args.batch.max(1), cfg.images_per_sample, cfg.vit.img_size);
@@ -239,15 +273,29 @@ pub fn run(args: Args) -> Result<ExitCode> {
             .unwrap_or_default()
     });
     anyhow::ensure!(!out.is_empty(), "flow stage failed");
+    let model_rss = peak_rss_bytes();
+    let kernel = model.kernel();
+    let compute = match kernel {
+        Some(kind) => format!("{} on {kind}", model.precision()),
+        None => format!("{} on faer", model.precision()),
+    };
 
     println!(
-        "vla-mesh bench: batch {b}, {n} images of {side}², prompt {seq} tokens, {} flow steps, {} threads, load {load_secs:.1} s",
+        "vla-mesh bench: {compute}, batch {b}, {n} images of {side}², prompt {seq} tokens, {} flow steps, {} threads, weights {:.1} MiB, load {load_secs:.1} s",
         args.flow_steps,
-        rayon_threads()
+        rayon_threads(),
+        model.weight_bytes() as f64 / (1u64 << 20) as f64
     );
+    if kernel.is_some() {
+        println!("kernels: {}", vla_runtime::kernel_report());
+    }
+    let baseline = match kernel {
+        Some(_) => "bf16 GEMM/s",
+        None => "faer GEMM/s",
+    };
     println!(
         "{:<8} {:>10} {:>10} {:>12} {:>12} {:>9}",
-        "stage", "time ms", "GFLOP", "GFLOP/s", "faer GEMM/s", "ratio"
+        "stage", "time ms", "GFLOP", "GFLOP/s", baseline, "ratio"
     );
     let works = [
         ("vision", vision_work(&cfg, b * n), vision_t),
@@ -257,7 +305,7 @@ pub fn run(args: Args) -> Result<ExitCode> {
     let mut total = (0.0, 0.0);
     for (name, work, time) in &works {
         let secs = time.as_secs_f64();
-        let gemm_secs = plain_gemm_seconds(work, args.repeats);
+        let gemm_secs = plain_gemm_seconds(work, args.repeats, kernel)?;
         let rate = work.flops() / secs / 1e9;
         let plain = work.gemm_flops() / gemm_secs / 1e9;
         total.0 += secs;
@@ -278,10 +326,12 @@ pub fn run(args: Args) -> Result<ExitCode> {
         total.1 / 1e9,
         total.1 / total.0 / 1e9
     );
-    if let Some(rss) = peak_rss_bytes() {
+    let mib = |bytes: u64| bytes as f64 / (1u64 << 20) as f64;
+    if let (Some(model), Some(all)) = (model_rss, peak_rss_bytes()) {
         println!(
-            "peak resident memory: {:.2} GiB",
-            rss as f64 / (1u64 << 30) as f64
+            "peak resident memory: {:.0} MiB for load and stages, {:.0} MiB with the GEMM baselines",
+            mib(model),
+            mib(all)
         );
     }
     Ok(ExitCode::SUCCESS)
