@@ -41,11 +41,23 @@ impl Mesh {
             worker("flow", "flow-a", &model_dir, port, &logs),
         ];
         let model = Arc::new(FoundryVla::load(&model_dir).unwrap());
-        Mesh { port, router, workers, model, model_dir, logs }
+        Mesh {
+            port,
+            router,
+            workers,
+            model,
+            model_dir,
+            logs,
+        }
     }
 
     async fn ready(&self, session: &zenoh::Session) {
-        wait_for_workers(session, &["vision-a", "llm-a", "llm-b", "flow-a"], Duration::from_secs(60)).await;
+        wait_for_workers(
+            session,
+            &["vision-a", "llm-a", "llm-b", "flow-a"],
+            Duration::from_secs(60),
+        )
+        .await;
         // The router discovers the same tokens; its first good reply proves it is serving.
         let probe = probe(&self.model.config, "tiny", 999, 0, 5000);
         for attempt in 0..100 {
@@ -55,7 +67,12 @@ impl Mesh {
                     return;
                 }
             }
-            assert!(attempt < 99, "router never served: {:?}\n{}", result.err(), self.router.log_text());
+            assert!(
+                attempt < 99,
+                "router never served: {:?}\n{}",
+                result.err(),
+                self.router.log_text()
+            );
         }
     }
 
@@ -87,12 +104,23 @@ async fn twenty_robots_get_exactly_the_in_process_actions_and_batches_form() {
                 let (result, _) = send(&session, &p).await;
                 let reply = result.unwrap_or_else(|e| panic!("robot {robot}: {e}"));
                 if let InferOutcome::Ok { timings } = &reply.0.result {
-                    max_batch = max_batch.max(timings.stages.iter().map(|s| s.batch_size).max().unwrap_or(0));
+                    max_batch = max_batch.max(
+                        timings
+                            .stages
+                            .iter()
+                            .map(|s| s.batch_size)
+                            .max()
+                            .unwrap_or(0),
+                    );
                 }
-                let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("robot {robot}: error {code}"));
+                let got = actions_or_code(&reply)
+                    .unwrap_or_else(|code| panic!("robot {robot}: error {code}"));
                 let want = reference(&model, &p, FLOW_STEPS);
                 let d = max_diff(&got, &want);
-                assert!(d <= 1e-6, "robot {robot} tick {tick}: mesh differs from in-process by {d}");
+                assert!(
+                    d <= 1e-6,
+                    "robot {robot} tick {tick}: mesh differs from in-process by {d}"
+                );
             }
             max_batch
         });
@@ -114,7 +142,11 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
     let killed = Arc::new(tokio::sync::Notify::new());
     let mut tasks = tokio::task::JoinSet::new();
     for robot in 0..20u64 {
-        let (session, model, killed) = (session.clone(), Arc::clone(&mesh.model), Arc::clone(&killed));
+        let (session, model, killed) = (
+            session.clone(),
+            Arc::clone(&mesh.model),
+            Arc::clone(&killed),
+        );
         tasks.spawn(async move {
             let (mut ok, mut errors, mut after_kill_ok) = (0, Vec::new(), 0);
             let kill_seen = killed.notified();
@@ -131,7 +163,10 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
                     "robot {robot} waited {elapsed:?}, past its deadline"
                 );
                 let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
-                assert_eq!(reply.0.request_id, p.request.request_id, "reply for another request");
+                assert_eq!(
+                    reply.0.request_id, p.request.request_id,
+                    "reply for another request"
+                );
                 match actions_or_code(&reply) {
                     Ok(got) => {
                         assert!(max_diff(&got, &reference(&model, &p, FLOW_STEPS)) <= 1e-6);
@@ -158,16 +193,33 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
         after += a;
         errors.extend(e);
     }
-    assert_eq!(ok + errors.len(), 240, "every request gets exactly one reply");
+    assert_eq!(
+        ok + errors.len(),
+        240,
+        "every request gets exactly one reply"
+    );
     assert!(after > 0, "nothing succeeded after the kill");
     // Retries on the survivor absorb the failure; a rare deadline or unavailable is allowed.
-    assert!(errors.len() <= 12, "too many failures after one replica died: {errors:?}");
+    assert!(
+        errors.len() <= 12,
+        "too many failures after one replica died: {errors:?}"
+    );
     assert!(mesh.router.alive(), "the router exited");
 
     // A replica started later is used without restarting anything: stop the other original one.
-    mesh.workers.push(worker("llm", "llm-c", &mesh.model_dir, mesh.port, &mesh.logs));
+    mesh.workers.push(worker(
+        "llm",
+        "llm-c",
+        &mesh.model_dir,
+        mesh.port,
+        &mesh.logs,
+    ));
     wait_for_workers(&session, &["llm-c"], Duration::from_secs(60)).await;
-    mesh.workers.iter_mut().find(|p| p.name == "llm-b").unwrap().kill();
+    mesh.workers
+        .iter_mut()
+        .find(|p| p.name == "llm-b")
+        .unwrap()
+        .kill();
     let mut served = 0;
     for tick in 0..40 {
         let p = probe(&mesh.model.config, "tiny", 77, 100 + tick, TIMEOUT_MS);
@@ -178,7 +230,10 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
             }
         }
     }
-    assert!(served >= 30, "only {served} of 40 requests served by the late replica");
+    assert!(
+        served >= 30,
+        "only {served} of 40 requests served by the late replica"
+    );
     assert!(mesh.router.alive(), "the router exited");
 }
 
@@ -189,7 +244,15 @@ fn futures_poll<F: std::future::Future>(f: &mut std::pin::Pin<&mut F>) -> bool {
     f.as_mut().poll(&mut cx).is_ready()
 }
 
-fn error_code(result: Result<(vla_mesh_protocol::InferReply, Vec<vla_mesh_protocol::WireTensor>), String>) -> String {
+fn error_code(
+    result: Result<
+        (
+            vla_mesh_protocol::InferReply,
+            Vec<vla_mesh_protocol::WireTensor>,
+        ),
+        String,
+    >,
+) -> String {
     match result {
         Ok(reply) => match actions_or_code(&reply) {
             Ok(_) => "ok".into(),
@@ -229,7 +292,10 @@ async fn bad_input_gets_typed_errors_and_disturbs_nobody() {
                 .map_err(|e| e.to_string())
         }
     };
-    assert_eq!(error_code(raw(b"certainly not a frame".to_vec()).await), "invalid_request");
+    assert_eq!(
+        error_code(raw(b"certainly not a frame".to_vec()).await),
+        "invalid_request"
+    );
     let good_frame = {
         let p = probe(&cfg, "tiny", 50, 0, 5000);
         vla_mesh_protocol::encode(&p.request, &p.tensors).unwrap()
@@ -248,30 +314,53 @@ async fn bad_input_gets_typed_errors_and_disturbs_nobody() {
     let mut nan = probe(&cfg, "tiny", 52, 0, 5000);
     let mut values = nan.tensors[2].to_f32().unwrap();
     values[1] = f32::NAN;
-    nan.tensors[2] = vla_mesh_protocol::WireTensor::from_f32("proprio", nan.tensors[2].shape.clone(), &values).unwrap();
+    nan.tensors[2] =
+        vla_mesh_protocol::WireTensor::from_f32("proprio", nan.tensors[2].shape.clone(), &values)
+            .unwrap();
     assert_eq!(error_code(send(&session, &nan).await.0), "invalid_request");
 
     let mut shape = probe(&cfg, "tiny", 53, 0, 5000);
     let v = shape.tensors[3].to_f32().unwrap();
-    shape.tensors[3] = vla_mesh_protocol::WireTensor::from_f32("past_actions", vec![v.len()], &v).unwrap();
-    assert_eq!(error_code(send(&session, &shape).await.0), "invalid_request");
+    shape.tensors[3] =
+        vla_mesh_protocol::WireTensor::from_f32("past_actions", vec![v.len()], &v).unwrap();
+    assert_eq!(
+        error_code(send(&session, &shape).await.0),
+        "invalid_request"
+    );
 
     let mut dtype = probe(&cfg, "tiny", 54, 0, 5000);
     let n = dtype.tensors[0].numel();
-    dtype.tensors[0] = vla_mesh_protocol::WireTensor::from_i64("images", dtype.tensors[0].shape.clone(), &vec![1; n]).unwrap();
-    assert_eq!(error_code(send(&session, &dtype).await.0), "invalid_request");
+    dtype.tensors[0] = vla_mesh_protocol::WireTensor::from_i64(
+        "images",
+        dtype.tensors[0].shape.clone(),
+        &vec![1; n],
+    )
+    .unwrap();
+    assert_eq!(
+        error_code(send(&session, &dtype).await.0),
+        "invalid_request"
+    );
 
     let mut placeholders = probe(&cfg, "tiny", 55, 0, 5000);
     let mut ids = placeholders.tensors[1].to_i64().unwrap();
     let at = ids.iter().position(|&id| id == cfg.image_token_id).unwrap();
     ids[at] = 20;
-    placeholders.tensors[1] = vla_mesh_protocol::WireTensor::from_i64("input_ids", vec![ids.len()], &ids).unwrap();
-    assert_eq!(error_code(send(&session, &placeholders).await.0), "invalid_request");
+    placeholders.tensors[1] =
+        vla_mesh_protocol::WireTensor::from_i64("input_ids", vec![ids.len()], &ids).unwrap();
+    assert_eq!(
+        error_code(send(&session, &placeholders).await.0),
+        "invalid_request"
+    );
 
     let mut oversize = probe(&cfg, "tiny", 56, 0, 5000);
     let big = vec![0.0f32; 1_200_000];
-    oversize.tensors.push(vla_mesh_protocol::WireTensor::from_f32("padding", vec![big.len()], &big).unwrap());
-    assert_eq!(error_code(send(&session, &oversize).await.0), "invalid_request");
+    oversize
+        .tensors
+        .push(vla_mesh_protocol::WireTensor::from_f32("padding", vec![big.len()], &big).unwrap());
+    assert_eq!(
+        error_code(send(&session, &oversize).await.0),
+        "invalid_request"
+    );
 
     while let Some(done) = good.join_next().await {
         done.expect("a good robot was disturbed");
@@ -283,7 +372,16 @@ async fn vla_router_send(
     session: &zenoh::Session,
     p: &Probe,
     key: &str,
-) -> (Result<(vla_mesh_protocol::InferReply, Vec<vla_mesh_protocol::WireTensor>), String>, Duration) {
+) -> (
+    Result<
+        (
+            vla_mesh_protocol::InferReply,
+            Vec<vla_mesh_protocol::WireTensor>,
+        ),
+        String,
+    >,
+    Duration,
+) {
     let start = std::time::Instant::now();
     let frame = vla_mesh_protocol::encode(&p.request, &p.tensors).unwrap();
     let r = vla_router::client::infer_bytes(session, key, frame, Duration::from_secs(10))
@@ -294,7 +392,17 @@ async fn vla_router_send(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_burst_beyond_capacity_is_refused_as_overloaded_quickly() {
-    let mut mesh = Mesh::start("overload", &["--queue-capacity", "2", "--max-batch", "1", "--max-queue-delay-ms", "0"]);
+    let mut mesh = Mesh::start(
+        "overload",
+        &[
+            "--queue-capacity",
+            "2",
+            "--max-batch",
+            "1",
+            "--max-queue-delay-ms",
+            "0",
+        ],
+    );
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
     let mut tasks = tokio::task::JoinSet::new();
@@ -318,8 +426,14 @@ async fn a_burst_beyond_capacity_is_refused_as_overloaded_quickly() {
             other => panic!("unexpected outcome {other}"),
         }
     }
-    assert!(overloaded > 0, "a burst of 120 never overflowed queues of 2");
+    assert!(
+        overloaded > 0,
+        "a burst of 120 never overflowed queues of 2"
+    );
     assert!(ok > 0, "nothing was served");
-    assert!(slowest_refusal < Duration::from_secs(3), "refusals took {slowest_refusal:?}");
+    assert!(
+        slowest_refusal < Duration::from_secs(3),
+        "refusals took {slowest_refusal:?}"
+    );
     assert!(mesh.all_alive(), "a process exited");
 }

@@ -21,7 +21,11 @@ use vla_runtime::weights::WeightFile;
 const CHECKPOINT: &str = "vat_tiny/checkpoints/vat_tiny_libero_spatial--10_ckpt";
 
 fn convert(args: &[&str]) -> Output {
-    Command::new(BIN).arg("convert").args(args).output().expect("run vla-mesh convert")
+    Command::new(BIN)
+        .arg("convert")
+        .args(args)
+        .output()
+        .expect("run vla-mesh convert")
 }
 
 fn path(p: &Path) -> &str {
@@ -29,29 +33,48 @@ fn path(p: &Path) -> &str {
 }
 
 fn assert_success(out: &Output) {
-    assert!(out.status.success(), "convert failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "convert failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 fn assert_refused(out: &Output, needle: &str) {
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "expected a refusal, got {:?}: {stderr}", out.status);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "expected a refusal, got {:?}: {stderr}",
+        out.status
+    );
     assert!(stderr.contains(needle), "{stderr:?} lacks {needle:?}");
 }
 
 /// Every tensor of both files, by name: same names, shapes and bits.
 fn assert_same_weights(got: &Path, want: &Path) {
-    let (got, want) = (WeightFile::open(got).unwrap(), WeightFile::open(want).unwrap());
+    let (got, want) = (
+        WeightFile::open(got).unwrap(),
+        WeightFile::open(want).unwrap(),
+    );
     let (got, want) = (got.weights().unwrap(), want.weights().unwrap());
     let (mut got_keys, mut want_keys) = (got.keys(), want.keys());
     got_keys.sort();
     want_keys.sort();
     assert_eq!(got_keys, want_keys, "tensor names differ");
-    assert_eq!(want_keys.len(), 160, "the golden model has 144 backbone + 16 head tensors");
+    assert_eq!(
+        want_keys.len(),
+        160,
+        "the golden model has 144 backbone + 16 head tensors"
+    );
     for name in &want_keys {
         let (gs, gv) = got.get_any(name).unwrap();
         let (ws, wv) = want.get_any(name).unwrap();
         assert_eq!(gs, ws, "{name}: shape");
-        assert!(gv.iter().zip(&wv).all(|(a, b)| a.to_bits() == b.to_bits()), "{name}: values differ");
+        assert!(
+            gv.iter().zip(&wv).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{name}: values differ"
+        );
     }
 }
 
@@ -73,7 +96,9 @@ fn golden_actions(golden: &Path, dir: &Path) -> Vec<f64> {
             task_id: ids[i] as u32,
         })
         .collect();
-    model.unnormalize(&model.forward(&batch, None).unwrap()).unwrap()
+    model
+        .unnormalize(&model.forward(&batch, None).unwrap())
+        .unwrap()
 }
 
 fn fresh(root: &Path, name: &str) -> PathBuf {
@@ -95,22 +120,50 @@ fn the_authors_checkpoint_folder_converts_to_the_golden_weights() {
     let config = golden.join("vat_tiny/config.json");
     let eval = golden.join("vat_tiny/eval_config.yaml");
     assert_success(&convert(&[
-        "--model", path(&ckpt), "--out", path(&out), "--config", path(&config), "--eval-config", path(&eval),
+        "--model",
+        path(&ckpt),
+        "--out",
+        path(&out),
+        "--config",
+        path(&config),
+        "--eval-config",
+        path(&eval),
     ]));
     assert_same_weights(&out.join("model.safetensors"), &want);
     for file in ["config.json", "eval_config.yaml", "dataset_statistics.json"] {
-        let (a, b) = (std::fs::read(out.join(file)).unwrap(), std::fs::read(golden.join("vat_tiny").join(file)).unwrap());
+        let (a, b) = (
+            std::fs::read(out.join(file)).unwrap(),
+            std::fs::read(golden.join("vat_tiny").join(file)).unwrap(),
+        );
         assert_eq!(a, b, "{file} is copied unchanged");
     }
-    assert_eq!(golden_actions(&golden, &out), reference, "the converted folder runs differently");
+    assert_eq!(
+        golden_actions(&golden, &out),
+        reference,
+        "the converted folder runs differently"
+    );
 
     // Config from the preset; the suite comes from the statistics file's key.
     let out = fresh(&root, "preset");
-    assert_success(&convert(&["--model", path(&ckpt), "--out", path(&out), "--preset", "vat-tiny"]));
+    assert_success(&convert(&[
+        "--model",
+        path(&ckpt),
+        "--out",
+        path(&out),
+        "--preset",
+        "vat-tiny",
+    ]));
     assert_same_weights(&out.join("model.safetensors"), &want);
     let eval = std::fs::read_to_string(out.join("eval_config.yaml")).unwrap();
-    assert!(eval.contains("task_suite_name: \"libero_spatial\""), "{eval}");
-    assert_eq!(golden_actions(&golden, &out), reference, "the preset-configured folder runs differently");
+    assert!(
+        eval.contains("task_suite_name: \"libero_spatial\""),
+        "{eval}"
+    );
+    assert_eq!(
+        golden_actions(&golden, &out),
+        reference,
+        "the preset-configured folder runs differently"
+    );
     std::fs::remove_dir_all(&root).ok();
 }
 
@@ -121,16 +174,44 @@ fn conversions_without_a_fitting_config_are_refused_before_writing() {
     let ckpt = golden.join(CHECKPOINT);
 
     let out = fresh(&root, "no-config");
-    assert_refused(&convert(&["--model", path(&ckpt), "--out", path(&out)]), "--config FILE");
-    assert!(!out.join("model.safetensors").exists(), "nothing is written without a config");
+    assert_refused(
+        &convert(&["--model", path(&ckpt), "--out", path(&out)]),
+        "--config FILE",
+    );
+    assert!(
+        !out.join("model.safetensors").exists(),
+        "nothing is written without a config"
+    );
 
     let out = fresh(&root, "wrong-size");
-    assert_refused(&convert(&["--model", path(&ckpt), "--out", path(&out), "--preset", "vat-libero"]), "the config implies");
-    assert!(!out.join("model.safetensors").exists(), "nothing is written for a mismatched config");
+    assert_refused(
+        &convert(&[
+            "--model",
+            path(&ckpt),
+            "--out",
+            path(&out),
+            "--preset",
+            "vat-libero",
+        ]),
+        "the config implies",
+    );
+    assert!(
+        !out.join("model.safetensors").exists(),
+        "nothing is written for a mismatched config"
+    );
 
     let out = fresh(&root, "bad-suite");
     assert_refused(
-        &convert(&["--model", path(&ckpt), "--out", path(&out), "--preset", "vat-tiny", "--suite", "libero_10"]),
+        &convert(&[
+            "--model",
+            path(&ckpt),
+            "--out",
+            path(&out),
+            "--preset",
+            "vat-tiny",
+            "--suite",
+            "libero_10",
+        ]),
         "libero_10_no_noops",
     );
 

@@ -51,11 +51,23 @@ impl Mesh {
         ];
         let foundry = Arc::new(FoundryVla::load(&foundry_dir).unwrap());
         let vat = Arc::new(VatModel::load(&vat_dir).unwrap());
-        Mesh { port, router, workers, foundry, vat, logs }
+        Mesh {
+            port,
+            router,
+            workers,
+            foundry,
+            vat,
+            logs,
+        }
     }
 
     async fn ready(&self, session: &zenoh::Session) {
-        wait_for_workers(session, &["vision-a", "llm-a", "flow-a", "vat-a"], Duration::from_secs(60)).await;
+        wait_for_workers(
+            session,
+            &["vision-a", "llm-a", "flow-a", "vat-a"],
+            Duration::from_secs(60),
+        )
+        .await;
         // The router discovers the same tokens; a good reply for each model proves it serves both.
         let foundry = probe(&self.foundry.config, FOUNDRY, 999, 0, 5000);
         let vat = vat_probe(self.vat.config(), VAT, 999, 0, 5000);
@@ -68,7 +80,12 @@ impl Mesh {
                 if outcome_text(&result).0 == "ok" {
                     break;
                 }
-                assert!(attempt < 99, "router never served {what}: {:?}\n{}", outcome_text(&result), self.router.log_text());
+                assert!(
+                    attempt < 99,
+                    "router never served {what}: {:?}\n{}",
+                    outcome_text(&result),
+                    self.router.log_text()
+                );
                 tokio::time::sleep(Duration::from_millis(50)).await;
             }
         }
@@ -104,7 +121,13 @@ fn vat_batch(result: &Result<(vla_mesh_protocol::InferReply, Vec<WireTensor>), S
 
 /// Robot `robot`'s loop: `ticks` requests alternating between the two models, each checked
 /// against the in-process model. Returns the largest vat batch it was part of.
-async fn robot_loop(session: zenoh::Session, foundry: Arc<FoundryVla>, vat: Arc<VatModel>, robot: u64, ticks: u64) -> u32 {
+async fn robot_loop(
+    session: zenoh::Session,
+    foundry: Arc<FoundryVla>,
+    vat: Arc<VatModel>,
+    robot: u64,
+    ticks: u64,
+) -> u32 {
     let mut largest = 0;
     for tick in 0..ticks {
         if (robot + tick) % 2 == 0 {
@@ -112,9 +135,13 @@ async fn robot_loop(session: zenoh::Session, foundry: Arc<FoundryVla>, vat: Arc<
             let (result, _) = send(&session, &p).await;
             let reply = result.unwrap_or_else(|e| panic!("robot {robot} tick {tick}: {e}"));
             assert_eq!(reply.0.request_id, p.request.request_id);
-            let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("foundry robot {robot} tick {tick}: {code}"));
+            let got = actions_or_code(&reply)
+                .unwrap_or_else(|code| panic!("foundry robot {robot} tick {tick}: {code}"));
             let d = max_diff(&got, &reference(&foundry, &p, FLOW_STEPS));
-            assert!(d <= 1e-6, "foundry robot {robot} tick {tick}: mesh differs from in-process by {d}");
+            assert!(
+                d <= 1e-6,
+                "foundry robot {robot} tick {tick}: mesh differs from in-process by {d}"
+            );
         } else {
             let p = vat_probe(vat.config(), VAT, robot, tick, 20_000);
             let (result, _) = send_request(&session, &p.request, &p.tensors).await;
@@ -123,10 +150,19 @@ async fn robot_loop(session: zenoh::Session, foundry: Arc<FoundryVla>, vat: Arc<
             assert_eq!(reply.0.request_id, p.request.request_id);
             let tensor = reply.1.iter().find(|t| t.name == names::ACTIONS);
             let cfg = vat.config();
-            assert_eq!(tensor.map(|t| t.shape.clone()), Some(vec![cfg.chunk, cfg.head_out]), "{:?}", reply.0);
-            let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("vat robot {robot} tick {tick}: {code}"));
+            assert_eq!(
+                tensor.map(|t| t.shape.clone()),
+                Some(vec![cfg.chunk, cfg.head_out]),
+                "{:?}",
+                reply.0
+            );
+            let got = actions_or_code(&reply)
+                .unwrap_or_else(|code| panic!("vat robot {robot} tick {tick}: {code}"));
             let d = max_diff(&got, &vat_reference(&vat, &p));
-            assert!(d <= 1e-6, "vat robot {robot} tick {tick}: mesh differs from in-process by {d}");
+            assert!(
+                d <= 1e-6,
+                "vat robot {robot} tick {tick}: mesh differs from in-process by {d}"
+            );
         }
     }
     largest
@@ -134,24 +170,38 @@ async fn robot_loop(session: zenoh::Session, foundry: Arc<FoundryVla>, vat: Arc<
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn robots_interleaving_both_models_get_exactly_the_in_process_actions() {
-    let mut mesh = Mesh::start("vat-equal", &["--max-batch", "8", "--max-queue-delay-ms", "20"]);
+    let mut mesh = Mesh::start(
+        "vat-equal",
+        &["--max-batch", "8", "--max-queue-delay-ms", "20"],
+    );
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
     let mut tasks = tokio::task::JoinSet::new();
     for robot in 0..10u64 {
-        let (session, foundry, vat) = (session.clone(), Arc::clone(&mesh.foundry), Arc::clone(&mesh.vat));
+        let (session, foundry, vat) = (
+            session.clone(),
+            Arc::clone(&mesh.foundry),
+            Arc::clone(&mesh.vat),
+        );
         tasks.spawn(robot_loop(session, foundry, vat, robot, 6));
     }
     let mut largest = 0;
     while let Some(done) = tasks.join_next().await {
         largest = largest.max(done.expect("robot task"));
     }
-    assert!(largest > 1, "the vat stage never batched more than one request");
+    assert!(
+        largest > 1,
+        "the vat stage never batched more than one request"
+    );
     assert!(mesh.all_alive(), "a process exited");
 }
 
 /// The code and message of the reply to `request` + `tensors`.
-async fn outcome(session: &zenoh::Session, request: &vla_mesh_protocol::InferRequest, tensors: &[WireTensor]) -> (String, String) {
+async fn outcome(
+    session: &zenoh::Session,
+    request: &vla_mesh_protocol::InferRequest,
+    tensors: &[WireTensor],
+) -> (String, String) {
     outcome_text(&send_request(session, request, tensors).await.0)
 }
 
@@ -164,7 +214,11 @@ async fn bad_vat_input_gets_invalid_request_and_disturbs_nobody() {
     // Good robots of both models keep going while the bad requests arrive.
     let mut good = tokio::task::JoinSet::new();
     for robot in 0..4u64 {
-        let (session, foundry, vat) = (session.clone(), Arc::clone(&mesh.foundry), Arc::clone(&mesh.vat));
+        let (session, foundry, vat) = (
+            session.clone(),
+            Arc::clone(&mesh.foundry),
+            Arc::clone(&mesh.vat),
+        );
         good.spawn(robot_loop(session, foundry, vat, robot, 8));
     }
 
@@ -173,12 +227,42 @@ async fn bad_vat_input_gets_invalid_request_and_disturbs_nobody() {
     let side = cfg.img_size;
     let mut cases: Vec<(&str, vla_mesh_protocol::InferRequest, Vec<WireTensor>, &str)> = Vec::new();
 
-    let one_camera = WireTensor::from_f32(names::IMAGES, vec![1, 3, side, side], &vec![0.1; 3 * side * side]).unwrap();
-    cases.push(("one camera", base.request.clone(), vec![one_camera], "[2, 3, 224, 224]"));
-    let three = WireTensor::from_f32(names::IMAGES, vec![3, 3, side, side], &vec![0.1; 9 * side * side]).unwrap();
-    cases.push(("three cameras", base.request.clone(), vec![three], "[3, 3, 224, 224]"));
-    let small = WireTensor::from_f32(names::IMAGES, vec![2, 3, 112, 112], &vec![0.1; 6 * 112 * 112]).unwrap();
-    cases.push(("112 px", base.request.clone(), vec![small], "[2, 3, 112, 112]"));
+    let one_camera = WireTensor::from_f32(
+        names::IMAGES,
+        vec![1, 3, side, side],
+        &vec![0.1; 3 * side * side],
+    )
+    .unwrap();
+    cases.push((
+        "one camera",
+        base.request.clone(),
+        vec![one_camera],
+        "[2, 3, 224, 224]",
+    ));
+    let three = WireTensor::from_f32(
+        names::IMAGES,
+        vec![3, 3, side, side],
+        &vec![0.1; 9 * side * side],
+    )
+    .unwrap();
+    cases.push((
+        "three cameras",
+        base.request.clone(),
+        vec![three],
+        "[3, 3, 224, 224]",
+    ));
+    let small = WireTensor::from_f32(
+        names::IMAGES,
+        vec![2, 3, 112, 112],
+        &vec![0.1; 6 * 112 * 112],
+    )
+    .unwrap();
+    cases.push((
+        "112 px",
+        base.request.clone(),
+        vec![small],
+        "[2, 3, 112, 112]",
+    ));
 
     let mut r = base.request.clone();
     r.task_id = Some(cfg.num_tasks as u32);
@@ -186,11 +270,22 @@ async fn bad_vat_input_gets_invalid_request_and_disturbs_nobody() {
     let mut r = base.request.clone();
     r.task_id = None;
     r.instruction = Some("pick up the alphabet soup and place it in the basket".into());
-    cases.push(("another suite's instruction", r, base.tensors.clone(), "suite `libero_spatial`"));
+    cases.push((
+        "another suite's instruction",
+        r,
+        base.tensors.clone(),
+        "suite `libero_spatial`",
+    ));
     let mut r = base.request.clone();
     r.task_id = Some(1);
-    r.instruction = Some("pick up the black bowl next to the ramekin and place it on the plate".into());
-    cases.push(("id and instruction disagree", r, base.tensors.clone(), "(task 0)"));
+    r.instruction =
+        Some("pick up the black bowl next to the ramekin and place it on the plate".into());
+    cases.push((
+        "id and instruction disagree",
+        r,
+        base.tensors.clone(),
+        "(task 0)",
+    ));
     let mut r = base.request.clone();
     r.task_id = None;
     cases.push(("no task", r, base.tensors.clone(), "neither"));
@@ -203,15 +298,28 @@ async fn bad_vat_input_gets_invalid_request_and_disturbs_nobody() {
     let foundry = probe(&mesh.foundry.config, FOUNDRY, 61, 0, 5000);
     let mut r = foundry.request.clone();
     r.model = VAT.into();
-    cases.push(("a Foundry-VLA request for VAT", r, foundry.tensors.clone(), "only images"));
+    cases.push((
+        "a Foundry-VLA request for VAT",
+        r,
+        foundry.tensors.clone(),
+        "only images",
+    ));
     let mut r = base.request.clone();
     r.model = FOUNDRY.into();
-    cases.push(("a VAT request for Foundry-VLA", r, vec![foundry.tensors[0].clone()], "input_ids"));
+    cases.push((
+        "a VAT request for Foundry-VLA",
+        r,
+        vec![foundry.tensors[0].clone()],
+        "input_ids",
+    ));
 
     for (what, request, tensors, needle) in &cases {
         let (code, message) = outcome(&session, request, tensors).await;
         assert_eq!(code, "invalid_request", "{what}: {message}");
-        assert!(message.contains(needle), "{what}: {message:?} lacks {needle:?}");
+        assert!(
+            message.contains(needle),
+            "{what}: {message:?} lacks {needle:?}"
+        );
     }
 
     while let Some(done) = good.join_next().await {

@@ -38,7 +38,11 @@ pub fn tiny_model(root: &Path) -> PathBuf {
 
 /// A port on 127.0.0.1 that was free a moment ago.
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
 }
 
 /// A child process that is killed when dropped; its output goes to a log file.
@@ -60,7 +64,11 @@ impl Proc {
             .stderr(file)
             .spawn()
             .expect("spawn vla-mesh");
-        Proc { name: name.to_owned(), child, log }
+        Proc {
+            name: name.to_owned(),
+            child,
+            log,
+        }
     }
 
     /// Still running?
@@ -88,7 +96,12 @@ impl Drop for Proc {
 
 /// A router process listening on `port`.
 pub fn router(model: &Path, port: u16, extra: &[&str], logs: &Path) -> Proc {
-    let mut args: Vec<String> = vec!["serve".into(), "router".into(), "--model".into(), model.display().to_string()];
+    let mut args: Vec<String> = vec![
+        "serve".into(),
+        "router".into(),
+        "--model".into(),
+        model.display().to_string(),
+    ];
     args.extend(["--listen".into(), format!("tcp/127.0.0.1:{port}")]);
     args.extend(extra.iter().map(|s| s.to_string()));
     Proc::start("router", &args, logs)
@@ -184,7 +197,12 @@ pub fn probe(cfg: &FoundryVlaConfig, model: &str, robot: u64, tick: u64, timeout
     let tensors = vec![
         WireTensor::from_f32(names::IMAGES, vec![n, 3, side, side], &images).unwrap(),
         WireTensor::from_i64(names::INPUT_IDS, vec![ids.len()], &ids).unwrap(),
-        WireTensor::from_f32(names::PROPRIO, vec![cfg.proprio_steps(), cfg.proprio_dim], &proprio).unwrap(),
+        WireTensor::from_f32(
+            names::PROPRIO,
+            vec![cfg.proprio_steps(), cfg.proprio_dim],
+            &proprio,
+        )
+        .unwrap(),
         WireTensor::from_f32(names::PAST_ACTIONS, vec![cfg.past, a], &past).unwrap(),
     ];
     let mut actions = vec![0.0; t * a];
@@ -200,16 +218,24 @@ pub fn probe(cfg: &FoundryVlaConfig, model: &str, robot: u64, tick: u64, timeout
         past_mask: (0..t).map(|i| i < cfg.past).collect(),
         noise: gaussian_noise(seed, t * a),
     };
-    Probe { request, tensors, sample }
+    Probe {
+        request,
+        tensors,
+        sample,
+    }
 }
 
 /// Sends one request; returns the reply and the round-trip time.
-pub async fn send(session: &zenoh::Session, probe: &Probe) -> (Result<(InferReply, Vec<WireTensor>), String>, Duration) {
+pub async fn send(
+    session: &zenoh::Session,
+    probe: &Probe,
+) -> (Result<(InferReply, Vec<WireTensor>), String>, Duration) {
     let start = Instant::now();
     let wait = Duration::from_millis(u64::from(probe.request.timeout_ms) + 3000);
-    let result = vla_router::client::infer(session, "default", &probe.request, &probe.tensors, wait)
-        .await
-        .map_err(|e| e.to_string());
+    let result =
+        vla_router::client::infer(session, "default", &probe.request, &probe.tensors, wait)
+            .await
+            .map_err(|e| e.to_string());
     (result, start.elapsed())
 }
 
@@ -217,7 +243,11 @@ pub async fn send(session: &zenoh::Session, probe: &Probe) -> (Result<(InferRepl
 pub fn actions_or_code(reply: &(InferReply, Vec<WireTensor>)) -> Result<Vec<f32>, String> {
     match &reply.0.result {
         InferOutcome::Ok { .. } => {
-            let t = reply.1.iter().find(|t| t.name == names::ACTIONS).ok_or("no actions tensor")?;
+            let t = reply
+                .1
+                .iter()
+                .find(|t| t.name == names::ACTIONS)
+                .ok_or("no actions tensor")?;
             t.to_f32().map_err(|e| e.to_string())
         }
         InferOutcome::Err(e) => Err(e.code.as_str().to_owned()),
@@ -226,13 +256,18 @@ pub fn actions_or_code(reply: &(InferReply, Vec<WireTensor>)) -> Result<Vec<f32>
 
 /// What the in-process model returns for a probe.
 pub fn reference(model: &FoundryVla, probe: &Probe, flow_steps: usize) -> Vec<f32> {
-    model.generate(std::slice::from_ref(&probe.sample), flow_steps, None).unwrap()
+    model
+        .generate(std::slice::from_ref(&probe.sample), flow_steps, None)
+        .unwrap()
 }
 
 /// Largest absolute difference.
 pub fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 // ---- VAT and multi-model helpers (tests/vat_mesh.rs, tests/vat_convert.rs) ----
@@ -253,7 +288,14 @@ pub fn router_models(models: &[&Path], port: u16, extra: &[&str], logs: &Path) -
 pub fn vat_tiny_model(root: &Path) -> PathBuf {
     let dir = root.join("vat_tiny");
     let status = Command::new(BIN)
-        .args(["init-model", "--preset", "vat-tiny", "--seed", "11", "--out"])
+        .args([
+            "init-model",
+            "--preset",
+            "vat-tiny",
+            "--seed",
+            "11",
+            "--out",
+        ])
         .arg(&dir)
         .stdout(Stdio::null())
         .status()
@@ -272,8 +314,15 @@ pub fn golden_dir() -> Option<PathBuf> {
     if dir.is_dir() {
         return Some(dir);
     }
-    assert!(std::env::var("CI").as_deref() != Ok("true"), "golden fixtures missing at {}", dir.display());
-    eprintln!("notice: golden fixtures not found at {}; skipping", dir.display());
+    assert!(
+        std::env::var("CI").as_deref() != Ok("true"),
+        "golden fixtures missing at {}",
+        dir.display()
+    );
+    eprintln!(
+        "notice: golden fixtures not found at {}; skipping",
+        dir.display()
+    );
     None
 }
 
@@ -289,7 +338,13 @@ pub struct VatProbe {
 
 /// The VAT request of robot `robot` at tick `tick`: images vary with both; the task is sent as
 /// an id on even ticks and as its libero_spatial instruction on odd ones; odd robots send bf16.
-pub fn vat_probe(cfg: &vla_runtime::models::vat::VatConfig, model: &str, robot: u64, tick: u64, timeout_ms: u32) -> VatProbe {
+pub fn vat_probe(
+    cfg: &vla_runtime::models::vat::VatConfig,
+    model: &str,
+    robot: u64,
+    tick: u64,
+    timeout_ms: u32,
+) -> VatProbe {
     let (c, side) = (cfg.cameras, cfg.img_size);
     let shape = vec![c, 3, side, side];
     let values = gaussian_noise(robot * 7919 + tick * 31 + 5, c * 3 * side * side);
@@ -315,7 +370,12 @@ pub fn vat_probe(cfg: &vla_runtime::models::vat::VatConfig, model: &str, robot: 
         task_id: id,
         instruction,
     };
-    VatProbe { request, tensors: vec![images], pixels, task_id }
+    VatProbe {
+        request,
+        tensors: vec![images],
+        pixels,
+        task_id,
+    }
 }
 
 /// What the vat stage answers for a probe: the in-process forward, un-normalised, as f32.
@@ -329,7 +389,12 @@ pub fn vat_reference(model: &vla_runtime::models::vat::VatModel, probe: &VatProb
         task_id: probe.task_id,
     };
     let normalized = model.forward(&[input], None).unwrap();
-    model.unnormalize(&normalized).unwrap().iter().map(|&v| v as f32).collect()
+    model
+        .unnormalize(&normalized)
+        .unwrap()
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
 }
 
 /// Sends any request; returns the reply (or the transport failure) and the round-trip time.
