@@ -14,6 +14,27 @@ pub fn gaussian_noise(seed: u64, len: usize) -> Vec<f32> {
     (0..len).map(|_| StandardNormal.sample(&mut rng)).collect()
 }
 
+/// `len` samples of `N(mean, std²)` drawn in parallel chunks, each chunk with its own stream
+/// derived from `seed`, so the values are the same for any thread count (random weights of the
+/// init-model presets).
+pub fn normal_values(len: usize, mean: f32, std: f32, seed: u64) -> Vec<f32> {
+    use rayon::prelude::*;
+    const CHUNK: usize = 1 << 16;
+    let mut out = vec![mean; len];
+    let Ok(dist) = rand_distr::Normal::new(mean, std) else {
+        return out;
+    };
+    out.par_chunks_mut(CHUNK)
+        .enumerate()
+        .for_each(|(i, chunk)| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ((i as u64 + 1) << 32));
+            for v in chunk {
+                *v = dist.sample(&mut rng);
+            }
+        });
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

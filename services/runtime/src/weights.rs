@@ -419,6 +419,88 @@ pub fn write_safetensors(path: &Path, tensors: &[NamedTensor], store: StoreAs) -
     std::fs::rename(&tmp, path).map_err(|e| write_err(e.to_string()))
 }
 
+/// A tensor for [`write_safetensors_streamed`]: its values are made only when the writer
+/// reaches it.
+pub struct StreamedTensor<'a> {
+    /// Full key.
+    pub name: String,
+    /// Row-major shape.
+    pub shape: Vec<usize>,
+    /// Produces the `shape.iter().product()` values.
+    pub make: Box<dyn Fn() -> Vec<f32> + Sync + 'a>,
+}
+
+struct StreamedView<'a, 'b> {
+    tensor: &'b StreamedTensor<'a>,
+    store: StoreAs,
+    on_done: &'b (dyn Fn(usize) + Sync),
+}
+
+impl safetensors::tensor::View for &StreamedView<'_, '_> {
+    fn dtype(&self) -> Dtype {
+        match self.store {
+            StoreAs::F32 => Dtype::F32,
+            StoreAs::Bf16 => Dtype::BF16,
+        }
+    }
+
+    fn shape(&self) -> &[usize] {
+        &self.tensor.shape
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        let values = (self.tensor.make)();
+        let bytes = match self.store {
+            StoreAs::F32 => values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            StoreAs::Bf16 => values
+                .iter()
+                .flat_map(|v| bf16::from_f32(*v).to_le_bytes())
+                .collect(),
+        };
+        (self.on_done)(values.len());
+        std::borrow::Cow::Owned(bytes)
+    }
+
+    fn data_len(&self) -> usize {
+        let n: usize = self.tensor.shape.iter().product();
+        n * match self.store {
+            StoreAs::F32 => 4,
+            StoreAs::Bf16 => 2,
+        }
+    }
+}
+
+/// Writes tensors whose values are generated one at a time as the file is written, so a
+/// multi-gigabyte checkpoint never holds more than its largest tensor in memory. `progress`
+/// gets the number of values written so far. Same temporary-file-then-rename as
+/// [`write_safetensors`].
+pub fn write_safetensors_streamed(
+    path: &Path,
+    tensors: &[StreamedTensor],
+    store: StoreAs,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<()> {
+    let write_err = |p: &Path, message: String| RuntimeError::Write {
+        path: p.to_owned(),
+        message,
+    };
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let on_done = |n: usize| progress(done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n);
+    let views: Vec<StreamedView> = tensors
+        .iter()
+        .map(|tensor| StreamedView {
+            tensor,
+            store,
+            on_done: &on_done,
+        })
+        .collect();
+    let tmp = path.with_extension("safetensors.partial");
+    let named = views.iter().map(|v| (v.tensor.name.clone(), v));
+    safetensors::serialize_to_file(named, None, &tmp)
+        .map_err(|e| write_err(&tmp, e.to_string()))?;
+    std::fs::rename(&tmp, path).map_err(|e| write_err(path, e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -18,13 +18,9 @@
 //! generated while the file is written, so the real size never holds more than its largest
 //! tensor. Statistics are plausible LIBERO-like constants, not measured ones.
 
-use std::borrow::Cow;
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Normal};
-use rayon::prelude::*;
-use safetensors::tensor::{Dtype, View};
 
 use super::config::{
     RawEvalConfig, RawFilm, RawImageTransform, RawVatFile, RawVatModel, VatConfig, IMAGENET_MEAN,
@@ -32,7 +28,8 @@ use super::config::{
 };
 use super::stats::{RawActionStats, RawDatasetStats, RawProprioStats, RawStatisticsFile};
 use super::{statistics_path, weights_path, HEAD_PREFIX};
-use crate::weights::StoreAs;
+use crate::noise::normal_values;
+use crate::weights::{write_safetensors_streamed, StoreAs, StreamedTensor};
 use crate::{Result, RuntimeError};
 
 /// The built-in VAT sizes.
@@ -303,70 +300,9 @@ pub fn parameter_count(preset: Preset) -> Result<(usize, usize)> {
 fn generate(spec: &Spec, seed: u64) -> Vec<f32> {
     let len: usize = spec.shape.iter().product();
     match spec.init {
-        Init::Normal(std) => normal(len, std, 0.0, seed),
-        Init::Gain => normal(len, 0.02, 1.0, seed),
-        Init::Small => normal(len, 0.02, 0.0, seed),
-    }
-}
-
-/// Normal samples in parallel chunks, each with its own seeded stream (the same for any
-/// thread count).
-fn normal(len: usize, std: f32, mean: f32, seed: u64) -> Vec<f32> {
-    const CHUNK: usize = 1 << 16;
-    let mut out = vec![mean; len];
-    let Ok(dist) = Normal::new(mean, std) else {
-        return out;
-    };
-    out.par_chunks_mut(CHUNK)
-        .enumerate()
-        .for_each(|(i, chunk)| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ ((i as u64 + 1) << 32));
-            for v in chunk {
-                *v = dist.sample(&mut rng);
-            }
-        });
-    out
-}
-
-/// A tensor that exists only as a recipe until the writer asks for its bytes.
-struct Lazy<'a> {
-    spec: &'a Spec,
-    seed: u64,
-    store: StoreAs,
-    on_done: &'a (dyn Fn(usize) + Sync),
-}
-
-impl View for &Lazy<'_> {
-    fn dtype(&self) -> Dtype {
-        match self.store {
-            StoreAs::F32 => Dtype::F32,
-            StoreAs::Bf16 => Dtype::BF16,
-        }
-    }
-
-    fn shape(&self) -> &[usize] {
-        &self.spec.shape
-    }
-
-    fn data(&self) -> Cow<'_, [u8]> {
-        let values = generate(self.spec, self.seed);
-        let bytes = match self.store {
-            StoreAs::F32 => values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-            StoreAs::Bf16 => values
-                .iter()
-                .flat_map(|v| half::bf16::from_f32(*v).to_le_bytes())
-                .collect(),
-        };
-        (self.on_done)(values.len());
-        Cow::Owned(bytes)
-    }
-
-    fn data_len(&self) -> usize {
-        let n: usize = self.spec.shape.iter().product();
-        n * match self.store {
-            StoreAs::F32 => 4,
-            StoreAs::Bf16 => 2,
-        }
+        Init::Normal(std) => normal_values(len, 0.0, std, seed),
+        Init::Gain => normal_values(len, 1.0, 0.02, seed),
+        Init::Small => normal_values(len, 0.0, 0.02, seed),
     }
 }
 
@@ -442,27 +378,19 @@ pub fn write_model_with(
         std::fs::write(&path, text).map_err(|e| write_err(&path, e.to_string()))?;
     }
     let specs = specs(&cfg);
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let on_done = |n: usize| {
-        let total = done.fetch_add(n, std::sync::atomic::Ordering::Relaxed) + n;
-        progress(total);
-    };
     let mut seeds = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let lazy: Vec<Lazy> = specs
+    let tensors: Vec<StreamedTensor> = specs
         .iter()
-        .map(|spec| Lazy {
-            spec,
-            seed: seeds.random(),
-            store,
-            on_done: &on_done,
+        .map(|spec| {
+            let seed = seeds.random();
+            StreamedTensor {
+                name: spec.name.clone(),
+                shape: spec.shape.clone(),
+                make: Box::new(move || generate(spec, seed)),
+            }
         })
         .collect();
-    let path = weights_path(out);
-    let tmp = path.with_extension("safetensors.partial");
-    let views = lazy.iter().map(|t| (t.spec.name.clone(), t));
-    safetensors::serialize_to_file(views, None, &tmp)
-        .map_err(|e| write_err(&tmp, e.to_string()))?;
-    std::fs::rename(&tmp, &path).map_err(|e| write_err(&path, e.to_string()))
+    write_safetensors_streamed(&weights_path(out), &tensors, store, progress)
 }
 
 #[cfg(test)]
