@@ -1,0 +1,1 @@
+//! openpi-compatible WebSocket policy endpoint (msgpack-numpy framing) for vla-mesh.

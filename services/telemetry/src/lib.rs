@@ -1,0 +1,1 @@
+//! Prometheus metrics registries and the /metrics, /healthz, /readyz HTTP endpoint shared by every vla-mesh process.
