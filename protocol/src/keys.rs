@@ -10,6 +10,7 @@
 //! | `vla/<fleet>/info/<stage>/<model>/<worker_id>` | worker: queryable (optional) | a query with an empty payload is answered with a `WorkerInfo` frame |
 //! | `vla/<fleet>/live/worker/<stage>/<model>/<worker_id>/<capacity>` | worker: liveliness token | announces a replica and its capacity (max items per batch) |
 //! | `vla/<fleet>/live/router/<router_id>` | router: liveliness token | announces a router |
+//! | `vla/<fleet>/act/<model>` | policy gateway: queryable | robots send `ActRequest` frames (raw observations); the reply is an `ActReply`; an empty query gets a `PolicyInfo` |
 //!
 //! Wildcard selectors, for liveliness subscriptions: [`all_workers`] (`vla/<fleet>/live/worker/**`),
 //! [`workers_of`] (`vla/<fleet>/live/worker/<stage>/<model>/*/*`), [`all_routers`] and
@@ -113,6 +114,13 @@ pub fn infer(fleet: &str, model: &str) -> Result<String, ProtocolError> {
     validate_chunk("fleet", fleet)?;
     validate_chunk("model", model)?;
     Ok(format!("{ROOT}/{fleet}/infer/{model}"))
+}
+
+/// The policy gateway's queryable for one policy: `vla/<fleet>/act/<model>`.
+pub fn act(fleet: &str, model: &str) -> Result<String, ProtocolError> {
+    validate_chunk("fleet", fleet)?;
+    validate_chunk("model", model)?;
+    Ok(format!("{ROOT}/{fleet}/act/{model}"))
 }
 
 /// The inference queryable of every model of a fleet: `vla/<fleet>/infer/*`.
@@ -308,6 +316,7 @@ mod tests {
             "vla/lab-1/infer/foundry-vla-1.7b"
         );
         assert_eq!(infer_all("f").unwrap(), "vla/f/infer/*");
+        assert_eq!(act("f", "m").unwrap(), "vla/f/act/m");
         assert_eq!(
             stage("f", Stage::Llm, "m", "w_0").unwrap(),
             "vla/f/stage/llm/m/w_0"

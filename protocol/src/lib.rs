@@ -8,6 +8,8 @@
 //! - [`keys`] builds and parses every Zenoh key expression of the mesh (and is the only code that
 //!   does), with [`Stage`] naming the four stage services.
 //! - [`liveliness`] defines the tokens workers and routers announce themselves with.
+//! - [`act`] holds the robot-facing policy messages of the gateway (raw observations in, absolute
+//!   actions out).
 //! - [`messages`] holds the message bodies (requests, replies, stage batches) and the [`Message`]
 //!   trait that ties each to its [`MessageKind`].
 //! - [`tensor`] holds [`WireTensor`]: a named, shaped block of raw little-endian bytes.
@@ -29,6 +31,7 @@
 
 #![deny(missing_docs)]
 
+pub mod act;
 pub mod error;
 pub mod frame;
 pub mod keys;
@@ -37,6 +40,7 @@ pub mod messages;
 mod msgpack;
 pub mod tensor;
 
+pub use act::{ActOutcome, ActReply, ActRequest, PolicyInfo};
 pub use error::{ErrorBody, ErrorCode, ProtocolError};
 pub use frame::{decode, encode, peek_kind, Limits, MAGIC, PREFIX_LEN};
 pub use keys::Stage;

@@ -38,16 +38,25 @@ pub enum MessageKind {
     StageBatchReply,
     /// [`WorkerInfo`]: worker → whoever asked.
     WorkerInfo,
+    /// [`crate::act::ActRequest`]: robot → policy gateway.
+    ActRequest,
+    /// [`crate::act::ActReply`]: policy gateway → robot.
+    ActReply,
+    /// [`crate::act::PolicyInfo`]: policy gateway → whoever asked.
+    PolicyInfo,
 }
 
 impl MessageKind {
     /// Every kind.
-    pub const ALL: [MessageKind; 5] = [
+    pub const ALL: [MessageKind; 8] = [
         MessageKind::InferRequest,
         MessageKind::InferReply,
         MessageKind::StageBatchRequest,
         MessageKind::StageBatchReply,
         MessageKind::WorkerInfo,
+        MessageKind::ActRequest,
+        MessageKind::ActReply,
+        MessageKind::PolicyInfo,
     ];
 
     /// The kind's name on the wire, for example "infer_request".
@@ -58,6 +67,9 @@ impl MessageKind {
             MessageKind::StageBatchRequest => "stage_batch_request",
             MessageKind::StageBatchReply => "stage_batch_reply",
             MessageKind::WorkerInfo => "worker_info",
+            MessageKind::ActRequest => "act_request",
+            MessageKind::ActReply => "act_reply",
+            MessageKind::PolicyInfo => "policy_info",
         }
     }
 
@@ -389,7 +401,10 @@ mod tests {
                 "infer_reply",
                 "stage_batch_request",
                 "stage_batch_reply",
-                "worker_info"
+                "worker_info",
+                "act_request",
+                "act_reply",
+                "policy_info"
             ]
         );
         for kind in MessageKind::ALL {
