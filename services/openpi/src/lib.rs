@@ -20,9 +20,11 @@
 #![deny(missing_docs)]
 
 pub mod backend;
+pub mod codec;
 pub mod error;
 pub mod value;
 
+pub use codec::{decode, encode, DecodeLimits};
 pub use backend::{ActionChunk, BackendError, CameraImage, MappedObservation, PolicyBackend};
 pub use error::{OpenpiError, Result};
 pub use value::{DType, NdArray, Value};
