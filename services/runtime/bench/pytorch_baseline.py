@@ -273,28 +273,45 @@ def peak_rss_gib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1 << 20)  # Linux reports KiB
 
 
-def replan(model, inp, steps):
-    """One replan, timed per stage: returns (actions, {stage: seconds})."""
+def replan(model, inp, steps, stages=("vision", "llm", "flow")):
+    """One replan, timed per stage: returns (actions, {stage: seconds}).
+
+    A stage left out of `stages` is not timed; the next stage gets seeded random inputs of the
+    shape the skipped one would have produced (`--stages flow` times the flow head alone)."""
     vision, llm, head = model
     b = inp["input_ids"].shape[0]
+    c = llm.c
+    gen = torch.Generator().manual_seed(7)
     times = {}
     t0 = time.perf_counter()
-    px = inp["pixel_values"]
-    tokens = vision(px.reshape(-1, *px.shape[2:])).reshape(b, -1, llm.c.llm["dim"])
+    if "vision" in stages:
+        px = inp["pixel_values"]
+        tokens = vision(px.reshape(-1, *px.shape[2:])).reshape(b, -1, c.llm["dim"])
+    else:
+        tokens = torch.randn(b, c.images * c.tokens_per_image, c.llm["dim"], generator=gen)
     t1 = time.perf_counter()
-    cond = llm(inp["input_ids"], tokens)
+    if "llm" in stages:
+        cond = llm(inp["input_ids"], tokens)
+    else:
+        cond = torch.randn(b, c.cond_dim, generator=gen)
     t2 = time.perf_counter()
-    actions = head(cond, inp["proprioception"], inp["actions"], inp["past_mask"], inp["noise"], steps)
+    actions = None
+    if "flow" in stages:
+        actions = head(cond, inp["proprioception"], inp["actions"], inp["past_mask"], inp["noise"], steps)
     t3 = time.perf_counter()
-    times.update(vision=t1 - t0, llm=t2 - t1, flow=t3 - t2, total=t3 - t0)
-    return actions.float(), times
+    for name, dt in (("vision", t1 - t0), ("llm", t2 - t1), ("flow", t3 - t2)):
+        if name in stages:
+            times[name] = dt
+    times["total"] = sum(times.values())
+    return (actions.float() if actions is not None else None), times
 
 
-def run(model, inp, steps, repeats, bf16):
+def run(model, inp, steps, repeats, bf16, stages=("vision", "llm", "flow")):
+    """Fastest of `repeats` replans: each stage's time and the total are from the fastest replan."""
     best, out = None, None
     for _ in range(max(1, repeats)):
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out, times = replan(model, inp, steps)
+            out, times = replan(model, inp, steps, stages)
         if best is None or times["total"] < best["total"]:
             best = times
     return out, best
@@ -304,15 +321,26 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--model", required=True, help="model folder: config.yaml, vlm_config_model.yaml, model.safetensors")
     ap.add_argument("--batch", type=int, default=1, help="requests per batch (synthetic inputs)")
+    ap.add_argument("--batches", help="comma-separated batch sizes run in turn after one load (overrides --batch)")
     ap.add_argument("--flow-steps", type=int, default=None,
                     help="sampler steps (default: the golden set's meta.json with --inputs, else 8)")
     ap.add_argument("--instruction-tokens", type=int, default=18)
     ap.add_argument("--repeats", type=int, default=2, help="timed replans per precision; the fastest is reported")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="torch intra-op threads")
     ap.add_argument("--precision", choices=["both", "fp32", "bf16"], default="both")
+    ap.add_argument("--stages", default="vision,llm,flow",
+                    help="comma-separated subset of vision,llm,flow (skipped stages feed random inputs on)")
+    ap.add_argument("--json", action="store_true",
+                    help="also print one 'BENCH_JSON {...}' line per precision and batch (for vla-mesh bench)")
     ap.add_argument("--inputs", help="a golden inputs.safetensors to run instead of synthetic inputs")
     ap.add_argument("--check", help="a golden intermediates.safetensors: compare with actions_final")
     args = ap.parse_args()
+    stages = tuple(s for s in args.stages.split(",") if s)
+    if not stages or any(s not in ("vision", "llm", "flow") for s in stages):
+        ap.error(f"--stages takes a subset of vision,llm,flow, got {args.stages!r}")
+    batches = [int(b) for b in args.batches.split(",")] if args.batches else [args.batch]
+    if any(b < 1 for b in batches):
+        ap.error(f"batch sizes must be at least 1, got {batches}")
 
     torch.set_num_threads(args.threads)
     c = Config(args.model)
@@ -321,12 +349,6 @@ def main():
     model = (Vision(sd, c).eval(), Llm(sd, c).eval(), Head(sd, c).eval())
     del sd
     load_s = time.perf_counter() - t0
-    if args.inputs:
-        inp = load_file(args.inputs)
-        inp["past_mask"] = inp["past_mask"].bool()
-        inp = {k: (v.float() if v.is_floating_point() else v) for k, v in inp.items()}
-    else:
-        inp = synthetic_inputs(c, args.batch, args.instruction_tokens)
     if args.flow_steps is None:
         args.flow_steps = 8
         meta = os.path.join(os.path.dirname(os.path.abspath(args.inputs or "")), "meta.json")
@@ -335,22 +357,36 @@ def main():
 
             with open(meta) as f:
                 args.flow_steps = json.load(f)["sampler"]["num_inference_steps"]
-    b, seq = inp["input_ids"].shape[0], inp["input_ids"].shape[1] + 1
-    print(f"pytorch baseline: torch {torch.__version__}, batch {b}, {c.images} images of {c.img}², "
-          f"prompt {seq} tokens, {args.flow_steps} flow steps, {torch.get_num_threads()} threads, load {load_s:.1f} s")
-    print(f"{'precision':<10} {'vision ms':>10} {'llm ms':>10} {'flow ms':>10} {'total ms':>10}")
     results = {}
-    for name in (["fp32", "bf16"] if args.precision == "both" else [args.precision]):
-        out, t = run(model, inp, args.flow_steps, args.repeats, name == "bf16")
-        results[name] = out
-        print(f"{name:<10} {t['vision']*1e3:>10.1f} {t['llm']*1e3:>10.1f} {t['flow']*1e3:>10.1f} {t['total']*1e3:>10.1f}")
-    print(f"peak resident memory: {peak_rss_gib():.2f} GiB")
+    for bi, batch in enumerate(batches):
+        if args.inputs:
+            inp = load_file(args.inputs)
+            inp["past_mask"] = inp["past_mask"].bool()
+            inp = {k: (v.float() if v.is_floating_point() else v) for k, v in inp.items()}
+        else:
+            inp = synthetic_inputs(c, batch, args.instruction_tokens)
+        b, seq = inp["input_ids"].shape[0], inp["input_ids"].shape[1] + 1
+        if bi == 0:
+            print(f"pytorch baseline: torch {torch.__version__}, {c.images} images of {c.img}², "
+                  f"prompt {seq} tokens, {args.flow_steps} flow steps, {torch.get_num_threads()} threads, "
+                  f"stages {','.join(stages)}, load {load_s:.1f} s")
+        print(f"batch {b}")
+        print(f"{'precision':<10} {'vision ms':>10} {'llm ms':>10} {'flow ms':>10} {'total ms':>10}")
+        for name in (["fp32", "bf16"] if args.precision == "both" else [args.precision]):
+            out, t = run(model, inp, args.flow_steps, args.repeats, name == "bf16", stages)
+            results[name] = out
+            cell = lambda k: f"{t[k]*1e3:>10.1f}" if k in t else f"{'-':>10}"
+            print(f"{name:<10} {cell('vision')} {cell('llm')} {cell('flow')} {cell('total')}")
+            if args.json:
+                record = dict(t, mode=name, batch=b, seq=seq, peak_rss_bytes=peak_rss_gib() * (1 << 30))
+                print("BENCH_JSON " + json_dumps(record), flush=True)
+        print(f"peak resident memory: {peak_rss_gib():.2f} GiB", flush=True)
 
     if args.check:
         golden = load_file(args.check)
         ok = True
         for name, key, tol in (("fp32", "actions_final", 1e-4), ("bf16", "actions_bf16_autocast", None)):
-            if name not in results or key not in golden:
+            if results.get(name) is None or key not in golden:
                 continue
             d = (results[name] - golden[key].float()).abs().max().item()
             if tol is None:
@@ -360,6 +396,12 @@ def main():
                 print(f"check: max|{name} - {key}| = {d:.3e} ({'ok' if d <= tol else 'FAIL'}, limit {tol:g})")
         return 0 if ok else 1
     return 0
+
+
+def json_dumps(record):
+    import json
+
+    return json.dumps(record)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,475 @@
+//! The Foundry-VLA benchmark (issues 2 and 6): one replan per batch — vision (ViT, pixel
+//! shuffle, projector), LLM (conditioning from the last k layers at the action token), flow (the
+//! flow-matching sampler) — per precision and batch size, then optionally the eager-PyTorch
+//! baseline on the same shapes ([`super::torch`]), and one table comparing every mode.
+//!
+//! Each precision loads only the stages asked for, once, and runs every batch size; its peak
+//! resident memory is measured from just before its load. Inputs are seeded: random images,
+//! the SmolVLM2-shaped demo prompt, and random conditioning / image tokens for a stage whose
+//! predecessor is skipped (`--stages flow` times the flow head alone).
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use vla_runtime::models::foundry_vla::init::demo_prompt;
+use vla_runtime::models::foundry_vla::{
+    weights_path, ActionHead, FlowInput, FoundryVlaConfig, ImageBatch, LanguageModel, PromptInput,
+    VisionEncoder, BACKBONE_PREFIX,
+};
+use vla_runtime::noise::gaussian_noise;
+use vla_runtime::weights::WeightFile;
+use vla_runtime::KernelKind;
+
+use super::torch::{self, TorchRun};
+use super::{
+    best_of, check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, threads, Args,
+    GemmBaseline, Work,
+};
+
+/// The stages, in pipeline order.
+pub(crate) const STAGES: [&str; 3] = ["vision", "llm", "flow"];
+
+pub(crate) fn vision_work(cfg: &FoundryVlaConfig, images: usize) -> Work {
+    let v = &cfg.vit;
+    let (p, d) = (v.patches(), v.dim);
+    let rows = images * p;
+    let mut w = Work::default();
+    w.gemm(rows, 3 * v.patch * v.patch, d, 1);
+    w.gemm(rows, d, 3 * d, v.layers);
+    w.gemm(rows, d, d, v.layers);
+    w.gemm(rows, d, v.mlp_dim, v.layers);
+    w.gemm(rows, v.mlp_dim, d, v.layers);
+    w.gemm(
+        images * v.tokens_per_image(),
+        d * v.shuffle * v.shuffle,
+        cfg.llm.dim,
+        1,
+    );
+    w.attention(4.0 * (images * p * p * d * v.layers) as f64);
+    w
+}
+
+pub(crate) fn llm_work(cfg: &FoundryVlaConfig, batch: usize, seq: usize) -> Work {
+    let t = &cfg.llm;
+    let (d, f, l) = (t.dim, t.ffn_dim, t.layers);
+    let rows = batch * seq;
+    let mut w = Work::default();
+    w.gemm(rows, d, 3 * d, l);
+    w.gemm(rows, d, d, l - 1);
+    w.gemm(rows, d, 2 * f, l - 1);
+    w.gemm(rows, f, d, l - 1);
+    // The last layer computes only the action-token row.
+    w.gemm(batch, d, d, 1);
+    w.gemm(batch, d, 2 * f, 1);
+    w.gemm(batch, f, d, 1);
+    w.attention(4.0 * (batch * seq * seq * d * (l - 1) + batch * seq * d) as f64);
+    w
+}
+
+pub(crate) fn flow_work(cfg: &FoundryVlaConfig, batch: usize, steps: usize) -> Work {
+    let t = &cfg.head;
+    let (d, f, l) = (t.dim, t.ffn_dim, t.layers);
+    let (seq, horizon) = (cfg.head_seq_len(), cfg.horizon());
+    let rows = batch * seq;
+    let mut w = Work::default();
+    w.gemm(batch * cfg.cond_tokens(), cfg.cond_dim(), d, steps);
+    w.gemm(batch * horizon, cfg.action_dim, d, steps);
+    w.gemm(rows, d, 3 * d, l * steps);
+    w.gemm(rows, d, d, (l - 1) * steps);
+    w.gemm(rows, d, 2 * f, (l - 1) * steps);
+    w.gemm(rows, f, d, (l - 1) * steps);
+    w.gemm(batch * horizon, d, d, steps);
+    w.gemm(batch * horizon, d, 2 * f, steps);
+    w.gemm(batch * horizon, f, d, steps);
+    w.gemm(batch * horizon, d, cfg.action_dim, steps);
+    w.attention(
+        4.0 * (batch * seq * seq * d * (l - 1) * steps + batch * horizon * seq * d * steps) as f64,
+    );
+    w
+}
+
+/// The FLOPs of `stage` at batch `b`.
+pub(crate) fn stage_work(
+    cfg: &FoundryVlaConfig,
+    stage: &str,
+    b: usize,
+    seq: usize,
+    steps: usize,
+) -> Work {
+    match stage {
+        "vision" => vision_work(cfg, b * cfg.images_per_sample),
+        "llm" => llm_work(cfg, b, seq),
+        _ => flow_work(cfg, b, steps),
+    }
+}
+
+/// One mode's measurements at one batch size.
+pub(crate) struct Measured {
+    /// `f32 on faer`, `bf16 on amx`, `torch fp32`, `torch bf16 autocast`.
+    pub label: String,
+    /// Requests in the batch.
+    pub batch: usize,
+    /// Seconds per stage, in [`STAGES`] order; `None` for a stage not run.
+    pub stages: [Option<f64>; 3],
+    /// Seconds of the whole replan (the sum of the stages for the Rust runs).
+    pub total: f64,
+    /// Peak resident memory of the mode's process (or load) up to this batch.
+    pub peak_rss: Option<u64>,
+    /// The bf16 kernel, for the plain-GEMM baseline.
+    pub kernel: Option<KernelKind>,
+    /// Whether this is a Rust row (gets the plain-GEMM ratio).
+    pub rust: bool,
+}
+
+/// The loaded stages of one precision.
+struct Stages {
+    vision: Option<VisionEncoder>,
+    llm: Option<LanguageModel>,
+    head: Option<ActionHead>,
+}
+
+pub(crate) fn run(args: &Args) -> Result<ExitCode> {
+    check_weights(&args.model)?;
+    let mut run_stage = [false; 3];
+    for s in &args.stages {
+        match STAGES.iter().position(|x| x == s) {
+            Some(i) => run_stage[i] = true,
+            None => bail!("--stages takes a subset of vision,llm,flow; got `{s}`"),
+        }
+    }
+    let cfg = FoundryVlaConfig::from_dir(&args.model)?;
+    let (n, side) = (cfg.images_per_sample, cfg.vit.img_size);
+    let seq = demo_prompt(&cfg, n, args.instruction_tokens, 0).len() + 1;
+    println!(
+        "vla-mesh bench (Foundry-VLA): {n} images of {side}², prompt {seq} tokens, {} flow steps, stages {}, {} threads, best of {}",
+        args.flow_steps,
+        args.stages.join(","),
+        threads(),
+        args.repeats.max(1)
+    );
+
+    let mut results: Vec<Measured> = Vec::new();
+    for &precision in &args.precision {
+        let reset = reset_peak_rss();
+        let start = Instant::now();
+        let file = WeightFile::open(&weights_path(&args.model))?;
+        let root = file.weights_with(precision)?;
+        let backbone = root.pp(BACKBONE_PREFIX);
+        let stages = Stages {
+            vision: match run_stage[0] {
+                true => Some(VisionEncoder::load(&backbone, &cfg.vit, cfg.llm.dim)?),
+                false => None,
+            },
+            llm: match run_stage[1] {
+                true => Some(LanguageModel::load(&backbone, &cfg)?),
+                false => None,
+            },
+            head: match run_stage[2] {
+                true => Some(ActionHead::load(&root, &cfg)?),
+                false => None,
+            },
+        };
+        drop(root);
+        drop(file);
+        let kernel = stages
+            .vision
+            .as_ref()
+            .and_then(VisionEncoder::kernel)
+            .or_else(|| stages.llm.as_ref().and_then(LanguageModel::kernel))
+            .or_else(|| stages.head.as_ref().and_then(ActionHead::kernel));
+        let label = compute_label(precision, kernel);
+        let weights: usize = stages.vision.as_ref().map_or(0, |s| s.weight_bytes())
+            + stages.llm.as_ref().map_or(0, |s| s.weight_bytes())
+            + stages.head.as_ref().map_or(0, |s| s.weight_bytes());
+        println!(
+            "{label}: loaded in {:.1} s, weights {:.0} MiB{}",
+            start.elapsed().as_secs_f64(),
+            mib(weights as u64),
+            if reset {
+                ""
+            } else {
+                " (peak RSS mark not reset: includes earlier precisions)"
+            }
+        );
+        if kernel.is_some() {
+            println!("kernels: {}", vla_runtime::kernel_report());
+        }
+        for &b in &args.batch {
+            let stages_t = replan(args, &cfg, &stages, b)?;
+            let total = stages_t.iter().flatten().sum();
+            println!(
+                "{label}, batch {b}: {}total {:.1} ms",
+                stage_line(&stages_t),
+                total * 1e3
+            );
+            results.push(Measured {
+                label: label.clone(),
+                batch: b,
+                stages: stages_t,
+                total,
+                peak_rss: peak_rss_bytes(),
+                kernel,
+                rust: true,
+            });
+        }
+    }
+
+    if let Some(python) = &args.python {
+        for mode in &args.torch_modes {
+            let run = TorchRun {
+                python,
+                script: args.torch_script.clone(),
+                model: &args.model,
+                batches: &args.batch,
+                mode,
+                repeats: args.repeats,
+                flow_steps: args.flow_steps,
+                instruction_tokens: args.instruction_tokens,
+                threads: threads(),
+                stages: &args.stages,
+            };
+            let measured = torch::run(&run, seq)?;
+            results.extend(measured);
+        }
+    }
+    print_table(args, &cfg, seq, &results)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn stage_line(stages: &[Option<f64>; 3]) -> String {
+    STAGES
+        .iter()
+        .zip(stages)
+        .filter_map(|(name, t)| t.map(|t| format!("{name} {:.1} ms, ", t * 1e3)))
+        .collect()
+}
+
+/// Times each asked-for stage at batch `b` (fastest of `repeats`).
+fn replan(
+    args: &Args,
+    cfg: &FoundryVlaConfig,
+    stages: &Stages,
+    b: usize,
+) -> Result<[Option<f64>; 3]> {
+    let (n, side, d) = (cfg.images_per_sample, cfg.vit.img_size, cfg.llm.dim);
+    let mut times = [None; 3];
+    let per_request_tokens = n * cfg.vit.tokens_per_image() * d;
+    let mut tokens = gaussian_noise(7, b * per_request_tokens);
+    if let Some(vision) = &stages.vision {
+        let pixels: Vec<Vec<f32>> = (0..b)
+            .map(|i| gaussian_noise(i as u64, n * 3 * side * side))
+            .collect();
+        let images: Vec<ImageBatch> = pixels
+            .iter()
+            .map(|p| ImageBatch {
+                pixels: p,
+                count: n,
+                height: side,
+                width: side,
+            })
+            .collect();
+        let mut failed = None;
+        let t = best_of(args.repeats, || match vision.forward(&images, None) {
+            Ok(out) => tokens = out,
+            Err(e) => failed = Some(e),
+        });
+        if let Some(e) = failed {
+            return Err(e).context("vision stage");
+        }
+        times[0] = Some(t.as_secs_f64());
+    }
+    let cd = cfg.cond_dim();
+    let mut cond = gaussian_noise(8, b * cd);
+    if let Some(llm) = &stages.llm {
+        let prompts: Vec<Vec<i64>> = (0..b)
+            .map(|i| demo_prompt(cfg, n, args.instruction_tokens, i as u64))
+            .collect();
+        ensure!(
+            tokens.len() == b * per_request_tokens,
+            "vision gave {} values",
+            tokens.len()
+        );
+        let inputs: Vec<PromptInput> = prompts
+            .iter()
+            .enumerate()
+            .map(|(i, ids)| PromptInput {
+                input_ids: ids,
+                image_tokens: &tokens[i * per_request_tokens..(i + 1) * per_request_tokens],
+            })
+            .collect();
+        let mut failed = None;
+        let t = best_of(args.repeats, || match llm.forward(&inputs, None) {
+            Ok(out) => cond = out,
+            Err(e) => failed = Some(e),
+        });
+        if let Some(e) = failed {
+            return Err(e).context("llm stage");
+        }
+        times[1] = Some(t.as_secs_f64());
+    }
+    if let Some(head) = &stages.head {
+        let (t_len, a) = (cfg.horizon(), cfg.action_dim);
+        let proprio = vec![0.1f32; cfg.proprio_steps() * cfg.proprio_dim];
+        let actions = vec![0.0f32; t_len * a];
+        let mask: Vec<bool> = (0..t_len).map(|i| i < cfg.past).collect();
+        let noise: Vec<Vec<f32>> = (0..b)
+            .map(|i| gaussian_noise(100 + i as u64, t_len * a))
+            .collect();
+        let flows: Vec<FlowInput> = (0..b)
+            .map(|i| FlowInput {
+                conditioning: &cond[i * cd..(i + 1) * cd],
+                proprio: &proprio,
+                actions: &actions,
+                past_mask: &mask,
+                noise: &noise[i],
+            })
+            .collect();
+        let mut failed = None;
+        let t = best_of(args.repeats, || {
+            if let Err(e) = head.sample(&flows, args.flow_steps, None) {
+                failed = Some(e);
+            }
+        });
+        if let Some(e) = failed {
+            return Err(e).context("flow stage");
+        }
+        times[2] = Some(t.as_secs_f64());
+    }
+    Ok(times)
+}
+
+/// Per batch size, per stage and end to end: every mode's time, rate and speed-ups.
+fn print_table(
+    args: &Args,
+    cfg: &FoundryVlaConfig,
+    seq: usize,
+    results: &[Measured],
+) -> Result<()> {
+    let mut baseline = GemmBaseline::new(args.repeats);
+    let torch_labels: Vec<String> = results
+        .iter()
+        .filter(|r| !r.rust)
+        .map(|r| r.label.clone())
+        .fold(Vec::new(), |mut v, l| {
+            if !v.contains(&l) {
+                v.push(l);
+            }
+            v
+        });
+    println!();
+    let mut header = format!(
+        "{:<22} {:>5} {:>7} {:>10} {:>10} {:>8} {:>8}",
+        "mode", "batch", "stage", "time ms", "ms/req", "GFLOP", "GFLOP/s"
+    );
+    if !args.no_gemm_baseline {
+        header += &format!(" {:>10}", "vs GEMM");
+    }
+    for t in &torch_labels {
+        header += &format!(" {:>14}", format!("× {}", t.trim_start_matches("torch ")));
+    }
+    header += &format!(" {:>9}", "peak MiB");
+    println!("{header}");
+    for &b in &args.batch {
+        for (si, stage) in STAGES.iter().chain(["total"].iter()).enumerate() {
+            for r in results.iter().filter(|r| r.batch == b) {
+                let secs = match r.stages.get(si) {
+                    Some(t) => match t {
+                        Some(t) => *t,
+                        None => continue,
+                    },
+                    None => r.total,
+                };
+                let work = if si < 3 {
+                    stage_work(cfg, stage, b, seq, args.flow_steps)
+                } else {
+                    let mut all = Work::default();
+                    for (i, s) in STAGES.iter().enumerate() {
+                        if r.stages[i].is_some() {
+                            let w = stage_work(cfg, s, b, seq, args.flow_steps);
+                            all.gemms.extend(w.gemms);
+                            all.other_flops += w.other_flops;
+                        }
+                    }
+                    all
+                };
+                let rate = work.flops() / secs / 1e9;
+                let mut line = format!(
+                    "{:<22} {:>5} {:>7} {:>10.1} {:>10.1} {:>8.1} {:>8.1}",
+                    r.label,
+                    b,
+                    stage,
+                    secs * 1e3,
+                    secs * 1e3 / b as f64,
+                    work.flops() / 1e9,
+                    rate
+                );
+                if !args.no_gemm_baseline {
+                    let cell = if r.rust {
+                        let plain = baseline.rate(&work, r.kernel)?;
+                        format!("{:.2}", rate / plain)
+                    } else {
+                        "-".to_owned()
+                    };
+                    line += &format!(" {cell:>10}");
+                }
+                for t in &torch_labels {
+                    let other = results
+                        .iter()
+                        .find(|o| &o.label == t && o.batch == b)
+                        .and_then(|o| match o.stages.get(si) {
+                            Some(x) => *x,
+                            None => Some(o.total),
+                        });
+                    let cell = other.map_or("-".to_owned(), |o| format!("{:.2}×", o / secs));
+                    line += &format!(" {cell:>14}");
+                }
+                let rss = r
+                    .peak_rss
+                    .map_or("-".to_owned(), |p| format!("{:.0}", mib(p)));
+                line += &format!(" {rss:>9}");
+                println!("{line}");
+            }
+        }
+    }
+    println!();
+    println!("× torch X = torch X's time / this mode's time (above 1: faster than torch X).");
+    if !args.no_gemm_baseline {
+        println!("vs GEMM = achieved rate / a plain GEMM on the same products (faer f32, or the bf16 Linear on the same kernel).");
+    }
+    // The flow head's batching gain, when it ran at more than one size.
+    for label in results
+        .iter()
+        .map(|r| r.label.clone())
+        .fold(Vec::<String>::new(), |mut v, l| {
+            if !v.contains(&l) {
+                v.push(l);
+            }
+            v
+        })
+    {
+        let flow = |b: usize| {
+            results
+                .iter()
+                .find(|r| r.label == label && r.batch == b)
+                .and_then(|r| r.stages[2])
+                .map(|t| t / b as f64)
+        };
+        let smallest = args.batch.iter().copied().min().unwrap_or(1);
+        if let Some(base) = flow(smallest) {
+            let parts: Vec<String> = args
+                .batch
+                .iter()
+                .filter(|&&b| b != smallest)
+                .filter_map(|&b| flow(b).map(|t| format!("batch {b}: {:.3}", t / base)))
+                .collect();
+            if !parts.is_empty() {
+                println!(
+                    "{label}: flow per-request cost relative to batch {smallest}: {}",
+                    parts.join(", ")
+                );
+            }
+        }
+    }
+    Ok(())
+}
