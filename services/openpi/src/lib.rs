@@ -22,9 +22,11 @@
 pub mod backend;
 pub mod codec;
 pub mod error;
+pub mod mapping;
 pub mod value;
 
 pub use codec::{decode, encode, DecodeLimits};
 pub use backend::{ActionChunk, BackendError, CameraImage, MappedObservation, PolicyBackend};
+pub use mapping::{ExtraKeys, ImageLayout, KeyMap, KeyMapFile};
 pub use error::{OpenpiError, Result};
 pub use value::{DType, NdArray, Value};
