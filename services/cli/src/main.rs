@@ -41,6 +41,8 @@ enum Command {
     Up(commands::up::Args),
     /// Drive a router with a simulated fleet of robots and report latency, batching and errors.
     Robots(commands::robots::Args),
+    /// Run a Zenoh router (our zenohd) from a zenohd JSON5 config, until SIGINT or SIGTERM.
+    Zenohd(commands::zenohd::Args),
 }
 
 fn main() -> ExitCode {
@@ -61,6 +63,7 @@ fn main() -> ExitCode {
         Command::Serve(args) => commands::serve::run(args),
         Command::Up(args) => commands::up::run(args),
         Command::Robots(args) => commands::robots::run(args),
+        Command::Zenohd(args) => commands::zenohd::run(args),
     };
     match result {
         Ok(code) => code,

@@ -8,6 +8,7 @@ pub mod init_model;
 pub mod robots;
 pub mod serve;
 pub mod up;
+pub mod zenohd;
 
 /// A progress bar for long work, drawn on stderr only when it is a terminal.
 pub fn progress_bar(total: u64, what: &str) -> indicatif::ProgressBar {
