@@ -18,6 +18,7 @@
 //! depend on what it was batched with.
 #![deny(missing_docs)]
 
+pub mod alloc;
 pub mod error;
 pub mod layers;
 pub mod models;

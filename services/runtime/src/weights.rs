@@ -62,7 +62,9 @@ impl WeightFile {
     }
 
     /// Parses the header and returns the root view for loading a model in `precision`.
+    /// Also tunes the allocator for forward passes ([`crate::alloc::keep_freed_buffers`]).
     pub fn weights_with(&self, precision: Precision) -> Result<Weights<'_>> {
+        crate::alloc::keep_freed_buffers();
         let tensors =
             SafeTensors::deserialize(&self.mmap).map_err(|e| RuntimeError::Safetensors {
                 path: self.path.clone(),

@@ -17,7 +17,9 @@
 
 use rayon::prelude::*;
 
+use super::fastmath;
 use super::linear::matmul_transposed;
+use crate::precision::Precision;
 
 /// Which keys a query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -53,6 +55,9 @@ pub struct Segment {
 }
 
 /// Attention for every segment and head; returns `[Σ q_len, heads·head_dim]` in segment order.
+/// `precision` is the model's: [`Precision::Bf16`] takes the vectorised softmax of
+/// [`fastmath`], [`Precision::F32`] the exact `libm` one.
+#[allow(clippy::too_many_arguments)]
 pub fn attention(
     q: RowView,
     k: RowView,
@@ -61,6 +66,7 @@ pub fn attention(
     heads: usize,
     head_dim: usize,
     mask: AttentionMask,
+    precision: Precision,
 ) -> Vec<f32> {
     let width = heads * head_dim;
     let total_q: usize = segments.iter().map(|s| s.q_len).sum();
@@ -70,7 +76,7 @@ pub fn attention(
         .collect();
     let results: Vec<Vec<f32>> = tasks
         .par_iter()
-        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask))
+        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask, precision))
         .collect();
     let mut out = vec![0.0; total_q * width];
     let mut row_base = Vec::with_capacity(segments.len());
@@ -107,6 +113,7 @@ fn head_attention(
     head_dim: usize,
     scale: f32,
     mask: AttentionMask,
+    precision: Precision,
 ) -> Vec<f32> {
     let (lq, lk) = (seg.q_len, seg.k_len);
     let col = head * head_dim;
@@ -120,7 +127,10 @@ fn head_attention(
             AttentionMask::Bidirectional => lk,
             AttentionMask::Causal => (lk + i + 1).saturating_sub(lq).min(lk),
         };
-        softmax_prefix(row, visible, scale);
+        match precision {
+            Precision::F32 => softmax_prefix(row, visible, scale),
+            Precision::Bf16 => fastmath::softmax_prefix(row, visible, scale),
+        }
     }
     // out = P · V, computed as P · (Vᵀ)ᵀ so the one product routine serves both.
     let mut vt = vec![0.0; head_dim * lk];
@@ -225,7 +235,16 @@ mod tests {
                 k_start: 0,
                 k_len: lk,
             };
-            let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
+            let got = attention(
+                plain(&q, d),
+                plain(&k, d),
+                plain(&v, d),
+                &[seg],
+                1,
+                d,
+                mask,
+                Precision::F32,
+            );
             let want = slow(&q, &k, &v, lq, lk, d, causal);
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() < 1e-5, "lq={lq} causal={causal}: {g} vs {w}");
@@ -267,6 +286,7 @@ mod tests {
             heads,
             d,
             AttentionMask::Causal,
+            Precision::F32,
         );
         for seg in segs {
             let alone_rows = &qkv[seg.q_start * 3 * width..(seg.q_start + seg.q_len) * 3 * width];
@@ -289,6 +309,7 @@ mod tests {
                 heads,
                 d,
                 AttentionMask::Causal,
+                Precision::F32,
             );
             assert_eq!(
                 &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],

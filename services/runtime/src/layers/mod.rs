@@ -4,11 +4,13 @@
 //! layer's module doc gives its formula and shapes. Layers are plain structs loaded from a
 //! [`Weights`](crate::weights::Weights) view with the checkpoint's own names, and their forward
 //! passes take `&self`. [`Linear`] (and the patch embedding built on it) runs in the precision
-//! of the view it was loaded from; everything else here is f32 in both precisions.
+//! of the view it was loaded from; everything else here is f32 in both precisions; in bf16 the activations and the
+//! attention softmax use the vectorised [`fastmath`] forms instead of `libm`.
 
 pub mod activation;
 pub mod attention;
 pub mod embedding;
+pub mod fastmath;
 pub mod layer_norm;
 pub mod linear;
 pub mod patch_embed;

@@ -12,8 +12,8 @@
 //! ([`Taps::tail`]), that layer computes queries, the output projection and the MLP for those
 //! rows alone; keys and values still cover the whole sequence.
 
-use crate::layers::activation::swiglu;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::{activation, fastmath};
 use crate::layers::{LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
@@ -213,6 +213,7 @@ impl Transformer {
             self.cfg.heads,
             self.cfg.head_dim(),
             mask,
+            block.in_proj.precision(),
         );
         let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
         let mut y = block.out_proj.forward(&attn, q_rows);
@@ -227,7 +228,12 @@ impl Transformer {
             }
         }
         let h2 = block.ffn_norm.forward(&y);
-        let gated = swiglu(&block.w12.forward(&h2, q_rows), self.cfg.ffn_dim);
+        let fused = block.w12.forward(&h2, q_rows);
+        let gated = match block.w12.precision() {
+            Precision::F32 => activation::swiglu(&fused, self.cfg.ffn_dim),
+            Precision::Bf16 => fastmath::swiglu(&fused, self.cfg.ffn_dim),
+        };
+        drop(fused);
         let mlp = block.w3.forward(&gated, q_rows);
         for (a, b) in y.iter_mut().zip(&mlp) {
             *a += b;

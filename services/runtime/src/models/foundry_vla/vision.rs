@@ -12,11 +12,11 @@
 //! a final LayerNorm on every token. LayerNorm eps is the config's `ln_eps`. The projector is
 //! one bias-free Linear from `dim · f²` to the LLM width after a factor-`f` pixel shuffle.
 
-use crate::layers::activation::gelu_tanh;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::patch_embed::PatchEmbed;
 use crate::layers::pixel_shuffle::pixel_shuffle;
 use crate::layers::resize::bilinear_resize;
+use crate::layers::{activation, fastmath};
 use crate::layers::{LayerNorm, Linear};
 use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
@@ -68,12 +68,16 @@ impl VitBlock {
             cfg.heads,
             d / cfg.heads,
             AttentionMask::Bidirectional,
+            self.qkv.precision(),
         );
         for (a, b) in x.iter_mut().zip(self.out_proj.forward(&attn, rows)) {
             *a += b;
         }
         let mut hidden = self.fc1.forward(&self.ln2.forward(x), rows);
-        gelu_tanh(&mut hidden);
+        match self.fc1.precision() {
+            Precision::F32 => activation::gelu_tanh(&mut hidden),
+            Precision::Bf16 => fastmath::gelu_tanh(&mut hidden),
+        }
         for (a, b) in x.iter_mut().zip(self.fc2.forward(&hidden, rows)) {
             *a += b;
         }

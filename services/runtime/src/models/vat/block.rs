@@ -18,9 +18,10 @@
 //! row of the task table and keeps only the `[tasks, 2D]` result; since every product here is
 //! row-independent, the folded rows are bitwise the ones the MLP gives per request.
 
-use crate::layers::activation::gelu_erf;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::{activation, fastmath};
 use crate::layers::{LayerNorm, Linear};
+use crate::precision::Precision;
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::Result;
@@ -44,7 +45,7 @@ impl Mlp {
 
     fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let mut h = self.fc1.forward(x, rows);
-        gelu_erf(&mut h);
+        gelu_erf(&mut h, self.fc1.precision());
         self.fc2.forward(&h, rows)
     }
 }
@@ -68,7 +69,7 @@ impl Film {
 
     fn mlp(fc1: &Linear, fc2: &Linear, task_emb: &[f32], rows: usize) -> Vec<f32> {
         let mut h = fc1.forward(task_emb, rows);
-        gelu_erf(&mut h);
+        gelu_erf(&mut h, fc1.precision());
         fc2.forward(&h, rows)
     }
 
@@ -215,6 +216,7 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
+            self.qkv_non_act.precision(),
         );
         let vis_attn = self.proj_non_act.forward(&vis_attn, vis_rows);
 
@@ -236,6 +238,7 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
+            self.qkv_non_act.precision(),
         );
         let act_attn = self.proj_act.forward(&act_attn, act_rows);
         record(&mut trace, |t| {
@@ -267,6 +270,14 @@ fn view(data: &[f32], stride: usize, offset: usize) -> RowView<'_> {
         data,
         stride,
         offset,
+    }
+}
+
+/// Exact erf GELU in f32, the vectorised one in bf16.
+fn gelu_erf(x: &mut [f32], precision: Precision) {
+    match precision {
+        Precision::F32 => activation::gelu_erf(x),
+        Precision::Bf16 => fastmath::gelu_erf(x),
     }
 }
 

@@ -1,0 +1,36 @@
+//! Allocator tuning for the forward passes: freed activation buffers stay with the process.
+//!
+//! A forward pass allocates and frees buffers of tens of MB per layer (the fused `qkv` and MLP
+//! outputs of a 1.7B replan are 10–25 MB each). glibc's malloc serves such sizes with `mmap` and
+//! gives them back with `munmap` on free, or trims them off the heap top, so every layer took
+//! fresh pages from the kernel: page faults and kernel page zeroing were about a fifth of a bf16
+//! replan's CPU time in the profile. [`keep_freed_buffers`] raises glibc's mmap and trim
+//! thresholds once per process, so freed buffers are reused by the next layer instead. Nothing
+//! is computed differently; the resident set stays at the largest working set instead of
+//! shrinking between layers (a few hundred MB at batch 1).
+//!
+//! Called by every model load ([`WeightFile::weights_with`](crate::weights::WeightFile::weights_with)).
+//! On other C libraries it does nothing.
+
+use std::sync::Once;
+
+/// Buffers below this size come from the heap and are recycled there.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const MMAP_THRESHOLD: libc::c_int = 512 << 20;
+/// Free memory at the top of the heap is returned to the kernel only beyond this.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const TRIM_THRESHOLD: libc::c_int = 1 << 30;
+
+/// Raises glibc's mmap and trim thresholds (once per process; later calls do nothing).
+pub fn keep_freed_buffers() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| {
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        // SAFETY: mallopt only changes allocator parameters; it is called before the buffers
+        // it affects are allocated and does not touch existing allocations.
+        unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
+        }
+    });
+}

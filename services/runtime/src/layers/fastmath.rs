@@ -1,0 +1,285 @@
+//! Vectorised f32 transcendentals for the bf16 path: exp, tanh-GELU, erf-GELU, SiLU/SwiGLU and
+//! the attention softmax.
+//!
+//! In: f32 slices, modified in place (or written to an output slice). Out: the same functions as
+//! [`activation`](super::activation) and the exact softmax, to below 1e-6 absolute (exp and tanh
+//! to ~1 ulp; erf by Abramowitz & Stegun 7.1.26, |error| ≤ 1.5e-7 plus f32 rounding). That is four orders of
+//! magnitude below the bf16 rounding (2⁻⁸ relative) of the products these values feed, and the
+//! reference's autocast computes the same activations on bf16 tensors; the exact f32 path keeps
+//! `libm`, whose results the golden fixtures pin bit for bit.
+//!
+//! Every function is branch-free per element, so LLVM vectorises the loops; each loop is compiled
+//! twice, for AVX-512 and for the baseline target, and the AVX-512 copy is chosen at run time
+//! when the CPU has it. Both copies perform the same IEEE operations in the same order (no fused
+//! multiply-add is introduced), so the two give identical results.
+
+use rayon::prelude::*;
+
+/// Elementwise work is split over the rayon pool in chunks of this many values.
+const CHUNK: usize = 1 << 14;
+
+const LOG2E: f32 = std::f32::consts::LOG2_E;
+/// 1.5 · 2²³: adding it rounds a float of magnitude below 2²² to an integer, kept in the low
+/// mantissa bits.
+const ROUND_MAGIC: f32 = 12_582_912.0;
+/// ln 2 split into a part exact in few bits and the rest (Cody & Waite), so `x − n·ln 2` loses
+/// nothing for the |n| ≤ 127 used here.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+
+/// `e^x`, ~1 ulp for results in the normal range; inputs are clamped to [−87, 88] (results
+/// below 2⁻¹²⁶ become that, which is what every caller here multiplies or adds to 1 anyway).
+/// NaN propagates.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * LOG2E + ROUND_MAGIC;
+    let n = t - ROUND_MAGIC;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    // Taylor series to r⁶ on |r| ≤ ln2/2: truncation below 1.2e-7 relative.
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // n + 127 in the exponent field; t's low mantissa bits hold n (t = 1.5·2²³ + n).
+    let biased = (t.to_bits() as i32).wrapping_sub(0x4B40_0000) + 127;
+    p * f32::from_bits((biased << 23) as u32)
+}
+
+/// `tanh(x)` as `(e^{2x} − 1)/(e^{2x} + 1)` on x clamped to ±9 (where tanh rounds to ±1).
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    let e = exp(2.0 * x.clamp(-9.0, 9.0));
+    (e - 1.0) / (e + 1.0)
+}
+
+/// `erf(x)`, Abramowitz & Stegun 7.1.26.
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let ax = x.abs();
+    let t = 1.0 / (1.0 + 0.327_591_1 * ax);
+    let poly = t
+        * (0.254_829_6
+            + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+    (1.0 - poly * exp(-ax * ax)).copysign(x)
+}
+
+/// `x · σ(x)`.
+#[inline(always)]
+pub fn silu(x: f32) -> f32 {
+    x / (1.0 + exp(-x))
+}
+
+/// GELU, tanh form.
+#[inline(always)]
+fn gelu_tanh1(u: f32) -> f32 {
+    const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+    0.5 * u * (1.0 + tanh(SQRT_2_OVER_PI * (u + 0.044715 * u * u * u)))
+}
+
+/// GELU, erf form.
+#[inline(always)]
+fn gelu_erf1(u: f32) -> f32 {
+    0.5 * u * (1.0 + erf(u * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// Compiles `$body` (a function of slices, generic code inlined into it) once for AVX-512 and
+/// once for the baseline, and runs the AVX-512 copy where the CPU has it.
+macro_rules! multiversion {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
+        $(#[$doc])*
+        pub fn $name($($arg: $ty),*) {
+            #[inline(always)]
+            fn inner($($arg: $ty),*) $body
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2")]
+                unsafe fn wide($($arg: $ty),*) {
+                    inner($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the CPU has every feature `wide` is compiled for (checked above).
+                    return unsafe { wide($($arg),*) };
+                }
+            }
+            inner($($arg),*)
+        }
+    };
+}
+
+multiversion! {
+    /// GELU (tanh form) in place, one chunk.
+    fn gelu_tanh_chunk(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = gelu_tanh1(*v);
+        }
+    }
+}
+
+multiversion! {
+    /// GELU (erf form) in place, one chunk.
+    fn gelu_erf_chunk(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            *v = gelu_erf1(*v);
+        }
+    }
+}
+
+multiversion! {
+    /// `out = silu(gate) ⊙ value` for one row.
+    fn swiglu_row(out: &mut [f32], gate: &[f32], value: &[f32]) {
+        for ((o, &g), &v) in out.iter_mut().zip(gate).zip(value) {
+            *o = silu(g) * v;
+        }
+    }
+}
+
+multiversion! {
+    /// Softmax of `scale · row` in place (every value visible).
+    fn softmax_row(row: &mut [f32], scale: f32) {
+        const L: usize = 16;
+        let mut lanes = [f32::NEG_INFINITY; L];
+        let mut chunks = row.chunks_exact_mut(L);
+        for c in &mut chunks {
+            for (m, x) in lanes.iter_mut().zip(c.iter_mut()) {
+                *x *= scale;
+                *m = m.max(*x);
+            }
+        }
+        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for x in chunks.into_remainder() {
+            *x *= scale;
+            max = max.max(*x);
+        }
+        let mut sums = [0.0f32; L];
+        let mut chunks = row.chunks_exact_mut(L);
+        for c in &mut chunks {
+            for (s, x) in sums.iter_mut().zip(c.iter_mut()) {
+                *x = exp(*x - max);
+                *s += *x;
+            }
+        }
+        let mut sum: f32 = sums.iter().sum();
+        for x in chunks.into_remainder() {
+            *x = exp(*x - max);
+            sum += *x;
+        }
+        let inv = 1.0 / sum;
+        for x in row.iter_mut() {
+            *x *= inv;
+        }
+    }
+}
+
+/// GELU (tanh form) in place, split over the rayon pool.
+pub fn gelu_tanh(x: &mut [f32]) {
+    x.par_chunks_mut(CHUNK).for_each(gelu_tanh_chunk);
+}
+
+/// GELU (erf form) in place, split over the rayon pool.
+pub fn gelu_erf(x: &mut [f32]) {
+    x.par_chunks_mut(CHUNK).for_each(gelu_erf_chunk);
+}
+
+/// SwiGLU on a fused `[rows, 2·hidden]` matrix (gate first): `[rows, hidden]`.
+pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
+    let mut out = vec![0.0; fused.len() / 2];
+    if hidden == 0 {
+        return out;
+    }
+    out.par_chunks_mut(hidden)
+        .zip(fused.par_chunks_exact(2 * hidden))
+        .for_each(|(out_row, row)| {
+            let (gate, value) = row.split_at(hidden);
+            swiglu_row(out_row, gate, value);
+        });
+    out
+}
+
+/// Softmax of `scale · row[..visible]`; the masked tail becomes exactly zero.
+pub fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
+    let (live, masked) = row.split_at_mut(visible.min(row.len()));
+    masked.fill(0.0);
+    if !live.is_empty() {
+        softmax_row(live, scale);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid() -> impl Iterator<Item = f32> {
+        (-40_000..=40_000).map(|i| i as f32 * 1e-3)
+    }
+
+    #[test]
+    fn exp_is_within_two_ulps_over_the_normal_range() {
+        for x in (-8_700..=8_800).map(|i| i as f32 * 0.01) {
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            assert!(
+                ((got - want) / want).abs() < 2.5e-7,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+        assert!(exp(f32::NAN).is_nan());
+        // Far below the clamp the result is that of the clamp: tiny, positive, normal.
+        assert_eq!(exp(-1e4), exp(-87.0));
+        assert!(exp(-87.0) >= f32::MIN_POSITIVE);
+    }
+
+    #[test]
+    fn activations_match_the_exact_forms_to_a_few_e7() {
+        for u in grid() {
+            let tanh_gelu = 0.5
+                * u as f64
+                * (1.0 + (0.797_884_6 * (u as f64 + 0.044715 * (u as f64).powi(3))).tanh());
+            let erf_gelu = 0.5 * u as f64 * (1.0 + libm::erf(u as f64 / std::f64::consts::SQRT_2));
+            let silu_exact = u as f64 / (1.0 + (-(u as f64)).exp());
+            // A&S 7.1.26 is within 1.5e-7; `1 − poly·e^{−x²}` adds a few f32 roundings near 1.
+            let tol = 8e-7 * (1.0 + (u as f64).abs());
+            assert!(
+                (gelu_tanh1(u) as f64 - tanh_gelu).abs() < tol,
+                "tanh GELU({u})"
+            );
+            assert!(
+                (gelu_erf1(u) as f64 - erf_gelu).abs() < tol,
+                "erf GELU({u})"
+            );
+            assert!((silu(u) as f64 - silu_exact).abs() < tol, "silu({u})");
+            assert!(
+                (erf(u) as f64 - libm::erf(u as f64)).abs() < 8e-7,
+                "erf({u})"
+            );
+        }
+    }
+
+    #[test]
+    fn slice_forms_agree_with_the_scalar_ones_and_the_softmax_sums_to_one() {
+        let mut x: Vec<f32> = grid().step_by(7).collect();
+        let want: Vec<f32> = x.iter().map(|&u| gelu_tanh1(u)).collect();
+        gelu_tanh(&mut x);
+        assert_eq!(x, want);
+        let mut row: Vec<f32> = (0..37).map(|i| (i as f32 * 0.7).sin() * 9.0).collect();
+        let exact: Vec<f64> = {
+            let s: Vec<f64> = row[..30].iter().map(|&v| v as f64 * 0.3).collect();
+            let m = s.iter().cloned().fold(f64::MIN, f64::max);
+            let e: Vec<f64> = s.iter().map(|v| (v - m).exp()).collect();
+            let t: f64 = e.iter().sum();
+            e.iter().map(|v| v / t).collect()
+        };
+        softmax_prefix(&mut row, 30, 0.3);
+        for (g, w) in row.iter().zip(&exact) {
+            assert!((*g as f64 - w).abs() < 1e-6, "{g} vs {w}");
+        }
+        assert!(row[30..].iter().all(|&v| v == 0.0));
+        let fused: Vec<f32> = (0..40).map(|i| i as f32 * 0.1 - 2.0).collect();
+        let y = swiglu(&fused, 20);
+        for i in 0..20 {
+            assert_eq!(y[i], silu(fused[i]) * fused[20 + i]);
+        }
+    }
+}
