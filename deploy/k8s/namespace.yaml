@@ -1,0 +1,6 @@
+apiVersion: v1
+kind: Namespace
+metadata:
+  name: vla-mesh
+  labels:
+    app.kubernetes.io/part-of: vla-mesh
