@@ -264,6 +264,9 @@ pub enum PolicyError {
     /// `step` was called on a session that has never seen an observation to reset from.
     #[error("policy session used before reset")]
     NotReset,
+    /// An action was asked for while the replan this step started was never applied.
+    #[error("this step replans: apply the decoded chunk before executing an action")]
+    ReplanPending,
 }
 
 /// The error of one adapter step: either this crate's own, or the model call's.

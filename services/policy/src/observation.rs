@@ -148,7 +148,11 @@ impl FieldMapping {
 
     /// Reads this field's value from the actual state of `obs`.
     pub fn read(&self, obs: &Observation) -> Result<Vec<f64>> {
-        let state = &obs.actual;
+        self.read_state(&obs.actual)
+    }
+
+    /// Reads this field's value from a measured state.
+    pub fn read_state(&self, state: &PosesAndGrippers) -> Result<Vec<f64>> {
         let missing = |kind, name: &str| PolicyError::MissingObservation {
             kind,
             name: name.into(),

@@ -2,20 +2,24 @@
 //! client sessions.
 //!
 //! What it owns: [`PolicySpec`], built from the checkpoint files ([`CheckpointConfigs`]), the
-//! processor folder and [`PolicyOptions`]. It resolves field names and pose groups, the layout
-//! of the model's action and proprio vectors, the absolute action buffer layout, the image
-//! slots, the image chain settings and the gripper snap values, and refuses configurations the
-//! reference code would crash on or mishandle. The per-client state lives in `adapter`.
+//! processor folder and [`PolicyOptions`]. It checks the stats widths, builds the client-side
+//! [`PolicyLayout`] (fields, windows, image slots, gripper snap values), resolves the relative
+//! pose groups and the image chain settings, and refuses configurations the reference code would
+//! crash on or mishandle. The per-client state lives in `cadence`, the encoding of a replan
+//! window into model tensors (and of a chunk back into absolute actions) in `replan`.
 //!
 //! Spec: foundry-vla.md §1.8 (I/O sizes), §3, §5.2–5.4; golden README `policy_io` → adapter
 //! trace config.
 
 use std::path::Path;
+use std::sync::Arc;
 
-use crate::config::{parse_image_name, CheckpointConfigs, RoboticsDataParams};
+use crate::config::{CheckpointConfigs, RoboticsDataParams};
 use crate::error::{PolicyError, Result};
 use crate::gripper::{GripperField, DEFAULT_CLOSE_THRESHOLD, DEFAULT_OPEN_THRESHOLD};
 use crate::images::ResizeMethod;
+pub use crate::layout::{ImageSlotSpec, LowdimField};
+use crate::layout::{LayoutParams, PolicyLayout};
 use crate::normalizer::RoboticsNormalizer;
 use crate::observation::{FieldComponent, FieldMapping};
 use crate::processor::{ProcessorVariant, SmolVlmImageConfig, SmolVlmImageProcessor};
@@ -53,29 +57,6 @@ pub enum TextPipeline {
     RenderOnly(Option<ChatTemplate>),
 }
 
-/// One lowdim field and where it sits.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct LowdimField {
-    /// Resolved name.
-    pub mapping: FieldMapping,
-    /// Width.
-    pub dim: usize,
-    /// Offset in the model vector (and in the absolute buffer entry, which has the same layout
-    /// with `_relative` stripped).
-    pub offset: usize,
-}
-
-/// One image slot of the model input.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ImageSlotSpec {
-    /// `<camera>_t<index>`.
-    pub name: String,
-    /// Camera key in the observation.
-    pub camera: String,
-    /// Index into the image buffer.
-    pub buffer_index: usize,
-}
-
 /// A pose group whose fields are relative: converted as one SE(3) pose.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RelativePoseGroup {
@@ -88,26 +69,16 @@ pub struct RelativePoseGroup {
 /// The validated, shared description of one checkpoint's policy I/O.
 #[derive(Debug)]
 pub struct PolicySpec {
+    pub(crate) layout: Arc<PolicyLayout>,
     pub(crate) data: RoboticsDataParams,
     pub(crate) normalizer: RoboticsNormalizer,
-    pub(crate) action_fields: Vec<LowdimField>,
     pub(crate) action_groups: Vec<RelativePoseGroup>,
-    pub(crate) proprio_fields: Vec<LowdimField>,
     pub(crate) proprio_groups: Vec<RelativePoseGroup>,
-    pub(crate) action_dim: usize,
-    pub(crate) proprio_dim: usize,
-    pub(crate) past: usize,
-    pub(crate) future: usize,
-    pub(crate) cameras: Vec<String>,
-    pub(crate) image_slots: Vec<ImageSlotSpec>,
-    pub(crate) image_buffer_len: usize,
     pub(crate) resize_size: (u32, u32),
     pub(crate) resize_method: ResizeMethod,
     pub(crate) crop_hw: (u32, u32),
     pub(crate) image_processor: SmolVlmImageProcessor,
     pub(crate) text: TextPipeline,
-    pub(crate) options: PolicyOptions,
-    pub(crate) gripper_fields: Vec<GripperField>,
 }
 
 fn invalid(field: &str, value: String, reason: &str) -> PolicyError {
@@ -152,46 +123,56 @@ impl PolicySpec {
             stats,
             preprocessing,
         } = configs;
-        if options.open_loop_steps == 0 {
-            return Err(PolicyError::InvalidConfigValue {
-                file: "policy options".into(),
-                field: "open_loop_steps".into(),
-                value: "0".into(),
-                reason: "must be at least 1".into(),
-            });
-        }
         let normalizer = RoboticsNormalizer::new(normalization, stats)?;
-        let layout = |fields: &[String]| -> Result<(Vec<LowdimField>, usize)> {
-            let mut out = Vec::with_capacity(fields.len());
-            let mut offset = 0;
-            for f in fields {
-                let mapping = FieldMapping::parse(f)?;
-                let dim = normalizer.field_dimension(f)?;
-                if dim != mapping.component.dim() {
-                    return Err(PolicyError::BadStatsShape {
-                        field: f.clone(),
-                        key: "mean".into(),
-                        reason: format!(
-                            "width {dim}, but the field is a {:?} of width {}",
-                            mapping.component,
-                            mapping.component.dim()
-                        ),
+        // Widths come from the stats; the layout derives them from the component, so check that
+        // the two agree before the layout is built from names alone.
+        for f in data.action_fields.iter().chain(&data.proprioception_fields) {
+            let mapping = FieldMapping::parse(f)?;
+            let dim = normalizer.field_dimension(f)?;
+            if dim != mapping.component.dim() {
+                return Err(PolicyError::BadStatsShape {
+                    field: f.clone(),
+                    key: "mean".into(),
+                    reason: format!(
+                        "width {dim}, but the field is a {:?} of width {}",
+                        mapping.component,
+                        mapping.component.dim()
+                    ),
+                });
+            }
+        }
+        let mut gripper_fields = Vec::new();
+        for f in &data.action_fields {
+            let mapping = FieldMapping::parse(f)?;
+            if mapping.field.contains("gripper")
+                && matches!(mapping.component, FieldComponent::Gripper { .. })
+            {
+                if let Some((closed, open)) = normalizer.global_min_max(&mapping.absolute) {
+                    gripper_fields.push(GripperField {
+                        field: mapping.absolute.clone(),
+                        snap_closed: closed,
+                        snap_open: open,
                     });
                 }
-                out.push(LowdimField {
-                    mapping,
-                    dim,
-                    offset,
-                });
-                offset += dim;
             }
-            Ok((out, offset))
-        };
-        let (action_fields, action_dim) = layout(&data.action_fields)?;
-        let (proprio_fields, proprio_dim) = layout(&data.proprioception_fields)?;
+        }
+        let layout = PolicyLayout::new(LayoutParams {
+            action_fields: data.action_fields.clone(),
+            proprioception_fields: data.proprioception_fields.clone(),
+            image_names: data.image_names.clone(),
+            past: data.lowdim_past_timesteps,
+            future: data.lowdim_future_timesteps,
+            grippers: gripper_fields,
+            options,
+            pad_missing_images: data.pad_missing_images,
+        })?;
         for (declared, actual, name) in [
-            (data.action_dim, action_dim, "action_dim"),
-            (data.proprioception_dim, proprio_dim, "proprioception_dim"),
+            (data.action_dim, layout.action_dim(), "action_dim"),
+            (
+                data.proprioception_dim,
+                layout.proprio_dim(),
+                "proprioception_dim",
+            ),
         ] {
             if let Some(d) = declared.filter(|&d| d != actual) {
                 return Err(invalid(
@@ -212,51 +193,9 @@ impl PolicySpec {
                 "also an action field; the reference's lowdim dict would mix them",
             ));
         }
-        let action_groups = relative_groups(&data, &action_fields, "action_fields")?;
-        let proprio_groups = relative_groups(&data, &proprio_fields, "proprioception_fields")?;
-        check_output_poses(&action_fields)?;
-
-        let mut cameras: Vec<String> = Vec::new();
-        let mut indices = Vec::new();
-        for name in &data.image_names {
-            let (cam, t) = parse_image_name(name).ok_or_else(|| {
-                invalid(
-                    "image_names",
-                    name.clone(),
-                    "expected `<camera>_t<integer>`",
-                )
-            })?;
-            if !cameras.iter().any(|c| c == cam) {
-                cameras.push(cam.to_string());
-            }
-            indices.push((name.clone(), cam.to_string(), t));
-        }
-        let (min_t, max_t) = indices
-            .iter()
-            .fold((i64::MAX, i64::MIN), |(lo, hi), (_, _, t)| {
-                (lo.min(*t), hi.max(*t))
-            });
-        let image_buffer_len = if indices.is_empty() {
-            0
-        } else {
-            (max_t - min_t + 1) as usize
-        };
-        let mut image_slots = Vec::with_capacity(indices.len());
-        for (name, camera, t) in indices {
-            let idx = image_buffer_len as i64 - 1 + t;
-            if idx < 0 {
-                return Err(invalid(
-                    "image_names",
-                    name,
-                    "timestep index falls before the image buffer",
-                ));
-            }
-            image_slots.push(ImageSlotSpec {
-                name,
-                camera,
-                buffer_index: idx as usize,
-            });
-        }
+        let action_groups = relative_groups(&data, layout.action_fields(), "action_fields")?;
+        let proprio_groups =
+            relative_groups(&data, layout.proprio_fields(), "proprioception_fields")?;
 
         let variant = if data.use_hf_fast_tokenizer {
             ProcessorVariant::Fast
@@ -269,75 +208,58 @@ impl PolicySpec {
         // Refuse a multi-tile configuration at load time rather than on the first replan.
         image_processor.plan(crop_w, crop_h)?;
 
-        let mut gripper_fields = Vec::new();
-        for f in &action_fields {
-            if f.mapping.field.contains("gripper") {
-                if let Some((closed, open)) = normalizer.global_min_max(&f.mapping.absolute) {
-                    gripper_fields.push(GripperField {
-                        field: f.mapping.absolute.clone(),
-                        snap_closed: closed,
-                        snap_open: open,
-                    });
-                }
-            }
-        }
         Ok(Self {
-            past: data.lowdim_past_timesteps,
-            future: data.lowdim_future_timesteps,
+            layout: Arc::new(layout),
             normalizer,
-            action_fields,
             action_groups,
-            proprio_fields,
             proprio_groups,
-            action_dim,
-            proprio_dim,
-            cameras,
-            image_slots,
-            image_buffer_len,
             resize_size: preprocessing.resize_images_size,
             resize_method: preprocessing.image_resizing_method,
             crop_hw: (crop_h, crop_w),
             image_processor,
             text,
-            options,
-            gripper_fields,
             data,
         })
     }
 
+    /// The client-side part: fields, windows, image slots, grippers, options.
+    pub fn layout(&self) -> &Arc<PolicyLayout> {
+        &self.layout
+    }
+
     /// Width of the model's action vector.
     pub fn action_dim(&self) -> usize {
-        self.action_dim
+        self.layout.action_dim()
     }
 
     /// Width of the model's proprio vector.
     pub fn proprio_dim(&self) -> usize {
-        self.proprio_dim
+        self.layout.proprio_dim()
     }
 
     /// Timesteps of the action chunk: past + 1 + future.
     pub fn action_timesteps(&self) -> usize {
-        self.past + 1 + self.future
+        self.layout.action_timesteps()
     }
 
     /// Past steps (the tensor anchor).
     pub fn past_timesteps(&self) -> usize {
-        self.past
+        self.layout.past()
     }
 
     /// The action fields in model order.
     pub fn action_fields(&self) -> &[LowdimField] {
-        &self.action_fields
+        self.layout.action_fields()
     }
 
     /// The proprio fields in model order.
     pub fn proprio_fields(&self) -> &[LowdimField] {
-        &self.proprio_fields
+        self.layout.proprio_fields()
     }
 
     /// The image slots in model order.
     pub fn image_slots(&self) -> &[ImageSlotSpec] {
-        &self.image_slots
+        self.layout.image_slots()
     }
 
     /// The normalizer.
@@ -350,9 +272,14 @@ impl PolicySpec {
         &self.image_processor
     }
 
+    /// How the prompt is produced.
+    pub fn text(&self) -> &TextPipeline {
+        &self.text
+    }
+
     /// The serving options.
     pub fn options(&self) -> &PolicyOptions {
-        &self.options
+        self.layout.options()
     }
 
     /// The data params.
@@ -362,7 +289,7 @@ impl PolicySpec {
 
     /// Gripper fields under hysteresis with their snap values.
     pub fn gripper_fields(&self) -> &[GripperField] {
-        &self.gripper_fields
+        self.layout.gripper_fields()
     }
 }
 
@@ -425,28 +352,4 @@ fn relative_groups(
         }
     }
     Ok(groups)
-}
-
-/// Every robot named by an action pose field needs both xyz and rot_6d to form an action pose.
-fn check_output_poses(fields: &[LowdimField]) -> Result<()> {
-    for f in fields {
-        let (robot, want_rot) = match &f.mapping.component {
-            FieldComponent::Xyz { robot } => (robot, true),
-            FieldComponent::Rot6d { robot } => (robot, false),
-            FieldComponent::Gripper { .. } => continue,
-        };
-        let has = fields.iter().any(|g| match &g.mapping.component {
-            FieldComponent::Rot6d { robot: r } if want_rot => r == robot,
-            FieldComponent::Xyz { robot: r } if !want_rot => r == robot,
-            _ => false,
-        });
-        if !has {
-            return Err(invalid(
-                "action_fields",
-                f.mapping.field.clone(),
-                "pose needs both xyz and rot_6d action fields",
-            ));
-        }
-    }
-    Ok(())
 }
