@@ -160,7 +160,7 @@ impl<'a> Reader<'a> {
             0xc0 => Value::Nil,
             0xc2 => Value::Bool(false),
             0xc3 => Value::Bool(true),
-            0xc4 | 0xc5 | 0xc6 => {
+            0xc4..=0xc6 => {
                 let len = match marker {
                     0xc4 => self.len_u8()?,
                     0xc5 => self.len_u16()?,
@@ -283,7 +283,9 @@ fn label(path: &str) -> String {
 
 /// Takes the entry under a text key out of a map.
 fn take_field(entries: &mut Vec<(Value, Value)>, key: &str) -> Option<Value> {
-    let i = entries.iter().position(|(k, _)| k.key_text() == Some(key))?;
+    let i = entries
+        .iter()
+        .position(|(k, _)| k.key_text() == Some(key))?;
     Some(entries.swap_remove(i).1)
 }
 
@@ -325,7 +327,11 @@ fn ndarray_from_map(map: Value, path: &str, limits: &DecodeLimits) -> Result<NdA
             if dims.len() > limits.max_ndim {
                 return Err(field_err(
                     "shape",
-                    format!("has {} dimensions, above the limit of {}", dims.len(), limits.max_ndim),
+                    format!(
+                        "has {} dimensions, above the limit of {}",
+                        dims.len(),
+                        limits.max_ndim
+                    ),
                 ));
             }
             dims.iter()

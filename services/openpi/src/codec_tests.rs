@@ -75,8 +75,8 @@ fn replies_use_the_byte_layout_the_python_client_reads() {
 
 #[test]
 fn values_round_trip_through_encode_and_decode() {
-    let arr = NdArray::from_f64("actions", vec![2, 3], &[1.0, -2.5, 3.25, 0.0, 1e-300, -7.0])
-        .unwrap();
+    let arr =
+        NdArray::from_f64("actions", vec![2, 3], &[1.0, -2.5, 3.25, 0.0, 1e-300, -7.0]).unwrap();
     let v = Value::Map(vec![
         (Value::Str("actions".into()), Value::NdArray(arr)),
         (Value::Str("i".into()), Value::Int(-40_000)),
@@ -84,10 +84,7 @@ fn values_round_trip_through_encode_and_decode() {
         (Value::Str("neg".into()), Value::Int(i64::MIN)),
         (Value::Str("f".into()), Value::Float(f64::MAX)),
         (Value::Str("b".into()), Value::Bin(vec![0, 255, 7])),
-        (
-            Value::Str("long".into()),
-            Value::Str("é".repeat(40_000)),
-        ),
+        (Value::Str("long".into()), Value::Str("é".repeat(40_000))),
         (
             Value::Str("list".into()),
             Value::Array((0..70_000).map(|i| Value::Int(i % 300 - 150)).collect()),
@@ -113,7 +110,10 @@ fn every_scalar_width_decodes() {
         (&[0xd0, 0x80], Value::Int(-128)),
         (&[0xd1, 0x80, 0x00], Value::Int(-32_768)),
         (&[0xd2, 0xff, 0xff, 0xff, 0xfe], Value::Int(-2)),
-        (&[0xd3, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff], Value::Int(-1)),
+        (
+            &[0xd3, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff],
+            Value::Int(-1),
+        ),
         (&[0xca, 0x3f, 0xc0, 0, 0], Value::Float(1.5)),
         (&[0xe0], Value::Int(-32)),
         (&[0xc4, 0x02, 9, 8], Value::Bin(vec![9, 8])),
@@ -219,7 +219,10 @@ fn inconsistent_ndarray_maps_name_the_key_and_field() {
             "data",
         ),
         (
-            vec![("data", Value::Bin(vec![0; 4])), ("shape", good_shape.clone())],
+            vec![
+                ("data", Value::Bin(vec![0; 4])),
+                ("shape", good_shape.clone()),
+            ],
             "dtype",
         ),
         (

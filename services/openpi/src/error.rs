@@ -17,7 +17,9 @@ use crate::backend::BackendError;
 #[non_exhaustive]
 pub enum OpenpiError {
     /// The msgpack bytes end inside a value.
-    #[error("msgpack frame truncated at byte {offset}: {needed} more bytes needed, {remaining} left")]
+    #[error(
+        "msgpack frame truncated at byte {offset}: {needed} more bytes needed, {remaining} left"
+    )]
     Truncated {
         /// Where the value being read starts or continues.
         offset: usize,
@@ -49,7 +51,9 @@ pub enum OpenpiError {
         limit: usize,
     },
     /// Bytes after the top-level value.
-    #[error("msgpack frame has {remaining} trailing bytes after its value (ends at byte {offset})")]
+    #[error(
+        "msgpack frame has {remaining} trailing bytes after its value (ends at byte {offset})"
+    )]
     TrailingBytes {
         /// End of the value.
         offset: usize,

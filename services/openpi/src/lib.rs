@@ -23,10 +23,12 @@ pub mod backend;
 pub mod codec;
 pub mod error;
 pub mod mapping;
+pub mod server;
 pub mod value;
 
-pub use codec::{decode, encode, DecodeLimits};
 pub use backend::{ActionChunk, BackendError, CameraImage, MappedObservation, PolicyBackend};
-pub use mapping::{ExtraKeys, ImageLayout, KeyMap, KeyMapFile};
+pub use codec::{decode, encode, DecodeLimits};
 pub use error::{OpenpiError, Result};
+pub use mapping::{ExtraKeys, ImageLayout, KeyMap, KeyMapFile};
+pub use server::{serve, serve_with_config, ServerConfig};
 pub use value::{DType, NdArray, Value};

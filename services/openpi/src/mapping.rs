@@ -245,7 +245,11 @@ impl KeyMap {
         // A camera's image is moved out of the observation, so nothing else may read its key;
         // state fields may share a key (slices of one vector).
         let mut used: Vec<(String, &Vec<String>)> = Vec::new();
-        used.extend(cameras.iter().map(|c| (format!("cameras.{}", c.name), &c.path)));
+        used.extend(
+            cameras
+                .iter()
+                .map(|c| (format!("cameras.{}", c.name), &c.path)),
+        );
         used.extend(state.iter().map(|f| (format!("state.{}", f.name), &f.path)));
         used.extend(prompt.iter().map(|p| ("prompt".to_string(), &p.path)));
         for (i, (a, pa)) in used.iter().enumerate() {
@@ -269,7 +273,10 @@ impl KeyMap {
             ignore,
         };
         for ig in &map.ignore {
-            if let Some(used) = map.used_paths().find(|u| u.starts_with(ig) || ig.starts_with(u)) {
+            if let Some(used) = map
+                .used_paths()
+                .find(|u| u.starts_with(ig) || ig.starts_with(u))
+            {
                 return Err(OpenpiError::ConfigInvalid {
                     field: "ignore_keys".into(),
                     value: show(ig),
@@ -413,7 +420,10 @@ fn take(root: &mut Value, path: &[String], needed_for: &str) -> Result<Value> {
         let Value::Map(entries) = v else {
             break;
         };
-        let Some(pos) = entries.iter().position(|(key, _)| key.key_text() == Some(k)) else {
+        let Some(pos) = entries
+            .iter()
+            .position(|(key, _)| key.key_text() == Some(k))
+        else {
             break;
         };
         if i + 1 == path.len() {

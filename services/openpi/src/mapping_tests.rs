@@ -61,11 +61,7 @@ fn libero_obs() -> Vec<(&'static str, Value)> {
     ]
 }
 
-fn with(
-    mut entries: Vec<(&'static str, Value)>,
-    key: &'static str,
-    v: Option<Value>,
-) -> Value {
+fn with(mut entries: Vec<(&'static str, Value)>, key: &'static str, v: Option<Value>) -> Value {
     entries.retain(|(k, _)| *k != key);
     if let Some(v) = v {
         entries.push((key, v));
@@ -113,11 +109,7 @@ fn nested_chw_images_are_converted_to_hwc() {
 
 #[test]
 fn missing_keys_are_named_with_what_is_there() {
-    let err = map(
-        LIBERO,
-        with(libero_obs(), "observation/wrist_image", None),
-    )
-    .unwrap_err();
+    let err = map(LIBERO, with(libero_obs(), "observation/wrist_image", None)).unwrap_err();
     match err {
         OpenpiError::MissingKey {
             key,
@@ -131,7 +123,10 @@ fn missing_keys_are_named_with_what_is_there() {
         other => panic!("{other:?}"),
     }
     let nested = Value::map([
-        ("images", Value::map([("cam_high", Value::from(chw(2, 2, 0)))])),
+        (
+            "images",
+            Value::map([("cam_high", Value::from(chw(2, 2, 0)))]),
+        ),
         ("state", Value::from(vec![0.0])),
     ]);
     let err = map(ALOHA, nested).unwrap_err();
@@ -177,11 +172,15 @@ fn images_of_the_wrong_dtype_or_shape_are_typed_errors() {
     let cases: Vec<(Value, &str)> = vec![
         (float_img.into(), "dtype <f4"),
         (
-            NdArray::from_u8("x", vec![4, 4], vec![0; 16]).unwrap().into(),
+            NdArray::from_u8("x", vec![4, 4], vec![0; 16])
+                .unwrap()
+                .into(),
             "3 dimensions",
         ),
         (
-            NdArray::from_u8("x", vec![2, 2, 4], vec![0; 16]).unwrap().into(),
+            NdArray::from_u8("x", vec![2, 2, 4], vec![0; 16])
+                .unwrap()
+                .into(),
             "last dimension",
         ),
         (
@@ -266,7 +265,10 @@ fn prompts_come_from_str_bytes_or_numpy_text_and_defaults_fill_gaps() {
         Err(OpenpiError::MissingKey { ref key, .. }) if key == "prompt"
     ));
     assert_eq!(
-        prompt(Some(Value::Bin(b"open".to_vec()))).unwrap().prompt.as_deref(),
+        prompt(Some(Value::Bin(b"open".to_vec())))
+            .unwrap()
+            .prompt
+            .as_deref(),
         Some("open")
     );
     let text: Vec<u8> = "stack\0"
@@ -321,10 +323,7 @@ fn bad_key_map_files_are_refused_with_the_setting_named() {
         ("state:\n  s: { key: a, slice: [3, 3] }\n", "state.s.slice"),
         ("state:\n  s: { key: [] }\n", "state.s.key"),
         ("state:\n  s: { key: '' }\n", "state.s.key"),
-        (
-            "state:\n  s: { key: a }\nignore_keys: [a]\n",
-            "ignore_keys",
-        ),
+        ("state:\n  s: { key: a }\nignore_keys: [a]\n", "ignore_keys"),
         (
             "cameras:\n  c: { key: im }\n  d: { key: im }\n",
             "cameras.c.key",
@@ -349,7 +348,10 @@ fn key_maps_load_from_files_and_report_what_they_produce() {
     let path = dir.join("keymap.yaml");
     std::fs::write(&path, LIBERO).unwrap();
     let km = KeyMap::from_file(&path).unwrap();
-    assert_eq!(km.camera_names().collect::<Vec<_>>(), vec!["scene", "wrist"]);
+    assert_eq!(
+        km.camera_names().collect::<Vec<_>>(),
+        vec!["scene", "wrist"]
+    );
     assert_eq!(
         km.state_fields().collect::<Vec<_>>(),
         vec![("grip", Some(1)), ("xyz", Some(3))]

@@ -61,7 +61,11 @@ impl DType {
         let rest = chars.as_str();
         match order {
             '<' | '|' | '=' => {}
-            '>' => return Err(bad("big-endian arrays are not accepted; send little-endian")),
+            '>' => {
+                return Err(bad(
+                    "big-endian arrays are not accepted; send little-endian",
+                ))
+            }
             _ => return Err(bad("expected a byte-order prefix `<` or `|`")),
         }
         let (kind, width) = rest.split_at(rest.len().min(1));
@@ -223,16 +227,26 @@ impl NdArray {
             DType::Bool => d.iter().map(|&b| f64::from(u8::from(b != 0))).collect(),
             DType::U8 => d.iter().map(|&b| f64::from(b)).collect(),
             DType::I8 => d.iter().map(|&b| f64::from(b as i8)).collect(),
-            DType::U16 => chunks(d).map(|c| f64::from(u16::from_le_bytes(c))).collect(),
-            DType::I16 => chunks(d).map(|c| f64::from(i16::from_le_bytes(c))).collect(),
-            DType::U32 => chunks(d).map(|c| f64::from(u32::from_le_bytes(c))).collect(),
-            DType::I32 => chunks(d).map(|c| f64::from(i32::from_le_bytes(c))).collect(),
+            DType::U16 => chunks(d)
+                .map(|c| f64::from(u16::from_le_bytes(c)))
+                .collect(),
+            DType::I16 => chunks(d)
+                .map(|c| f64::from(i16::from_le_bytes(c)))
+                .collect(),
+            DType::U32 => chunks(d)
+                .map(|c| f64::from(u32::from_le_bytes(c)))
+                .collect(),
+            DType::I32 => chunks(d)
+                .map(|c| f64::from(i32::from_le_bytes(c)))
+                .collect(),
             DType::U64 => chunks(d).map(|c| u64::from_le_bytes(c) as f64).collect(),
             DType::I64 => chunks(d).map(|c| i64::from_le_bytes(c) as f64).collect(),
             DType::F16 => chunks(d)
                 .map(|c| f64::from(half::f16::from_le_bytes(c)))
                 .collect(),
-            DType::F32 => chunks(d).map(|c| f64::from(f32::from_le_bytes(c))).collect(),
+            DType::F32 => chunks(d)
+                .map(|c| f64::from(f32::from_le_bytes(c)))
+                .collect(),
             DType::F64 => chunks(d).map(f64::from_le_bytes).collect(),
             DType::Unicode(_) | DType::Bytes(_) => {
                 return Err(OpenpiError::WrongType {
@@ -266,10 +280,12 @@ impl NdArray {
                     if code == 0 {
                         break;
                     }
-                    s.push(char::from_u32(code).ok_or_else(|| OpenpiError::InvalidText {
-                        what: what.into(),
-                        reason: format!("code point {code:#x} is not a Unicode scalar"),
-                    })?);
+                    s.push(
+                        char::from_u32(code).ok_or_else(|| OpenpiError::InvalidText {
+                            what: what.into(),
+                            reason: format!("code point {code:#x} is not a Unicode scalar"),
+                        })?,
+                    );
                 }
                 s
             }
@@ -526,8 +542,13 @@ mod tests {
             .collect();
         let a = NdArray::new("p", DType::Unicode(7), vec![], data).unwrap();
         assert_eq!(a.to_text("p").unwrap(), "héllo");
-        let bad = NdArray::new("p", DType::Unicode(1), vec![], 0xD800u32.to_le_bytes().to_vec())
-            .unwrap();
+        let bad = NdArray::new(
+            "p",
+            DType::Unicode(1),
+            vec![],
+            0xD800u32.to_le_bytes().to_vec(),
+        )
+        .unwrap();
         assert!(matches!(
             bad.to_text("p"),
             Err(OpenpiError::InvalidText { .. })
