@@ -322,6 +322,33 @@ pub enum CheckpointError {
         target: &'static str,
     },
 
+    /// A published model folder cannot be used at all.
+    #[error("model folder {dir}: {problem}")]
+    PublishedFolder {
+        /// The folder.
+        dir: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+
+    /// Files a published model folder must hold are absent.
+    #[error("model folder {dir} lacks {}", .missing.join(", "))]
+    MissingPublishedFiles {
+        /// The folder.
+        dir: PathBuf,
+        /// Every missing file, relative to the folder.
+        missing: Vec<String>,
+    },
+
+    /// A published folder's config.yaml could not be read for its `ema` section.
+    #[error("{path}: {message}")]
+    PublishedConfig {
+        /// The file.
+        path: PathBuf,
+        /// The parser's message, or the size limit broken.
+        message: String,
+    },
+
     /// The safetensors crate rejected the data or failed writing it.
     #[error("safetensors {path}: {source}")]
     Safetensors {

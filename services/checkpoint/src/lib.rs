@@ -7,6 +7,9 @@
 //! (a bare state dict, spec/vat.md §8). Out: a [`StateDict`] of contiguous little-endian
 //! [`TensorData`] in the file's order, and optionally a `model.safetensors`.
 //!
+//! [`published`] inventories a published Foundry-VLA folder and converts its chosen checkpoint to
+//! `model.safetensors` on first use.
+//!
 //! Layout: `pickle` runs the pickle program without executing anything, `zip_entries` reads the
 //! archive with size checks, `torch` turns the pickle's tensor descriptions and the storages into
 //! tensors, `tensor` holds the data types, and `safetensors_out` writes and merges. Nothing here
@@ -16,6 +19,7 @@
 
 mod error;
 pub mod pickle;
+pub mod published;
 mod safetensors_out;
 mod tensor;
 mod torch;
