@@ -33,6 +33,7 @@ use vla_mesh_protocol::{BatchItem, ErrorBody, ErrorCode, Stage, StageTiming, Wir
 
 use crate::admission::{AdmissionQueue, BatchLimits, Queued, Rejection};
 use crate::dispatch::{self, Dispatcher};
+use crate::metrics::StageMetrics;
 use crate::model::StageSpec;
 use crate::replicas::{LeaseOutcome, ReplicaSet};
 
@@ -84,18 +85,21 @@ pub(crate) struct BatchSettings {
     pub max_bytes: usize,
 }
 
-/// The handle to one stage's queue: request tasks push into it, the batcher drains it.
+/// The handle to one stage's queue: request tasks push into it, the batcher drains it. Every
+/// change goes through [`StageQueue::with`], which keeps the queue-depth gauge current.
 pub(crate) struct StageQueue {
     queue: Mutex<AdmissionQueue<Pending>>,
     wake: Arc<Notify>,
+    metrics: Arc<StageMetrics>,
 }
 
 impl StageQueue {
-    /// A queue of `capacity` items woken through `wake`.
-    pub fn new(capacity: usize, wake: Arc<Notify>) -> Self {
+    /// A queue of `capacity` items woken through `wake`, its depth reported to `metrics`.
+    pub fn new(capacity: usize, wake: Arc<Notify>, metrics: Arc<StageMetrics>) -> Self {
         StageQueue {
             queue: Mutex::new(AdmissionQueue::new(capacity)),
             wake,
+            metrics,
         }
     }
 
@@ -103,23 +107,31 @@ impl StageQueue {
         self.queue.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// Runs `f` on the locked queue, then records its depth.
+    pub fn with<R>(&self, f: impl FnOnce(&mut AdmissionQueue<Pending>) -> R) -> R {
+        let mut queue = self.lock();
+        let out = f(&mut queue);
+        self.metrics.queue_depth(queue.len());
+        out
+    }
+
     /// Admits `item` (due at `deadline`) or refuses it at once, saying why. A refused item is
     /// dropped here: its request task holds the other end of its oneshot and answers itself.
     pub fn push(&self, item: Pending, deadline: Instant) -> Result<(), Rejection> {
-        let result = self.lock().push(item, deadline, Instant::now());
-        match result {
-            Ok(()) => {
-                self.wake.notify_one();
-                Ok(())
-            }
-            Err(rejected) => Err(rejected.reason),
+        let result = self.with(|q| {
+            q.push(item, deadline, Instant::now())
+                .map_err(|rejected| rejected.reason)
+        });
+        if result.is_ok() {
+            self.wake.notify_one();
         }
+        result
     }
 
     /// Puts already-admitted items back at the head (a failed batch that no single replica
     /// could retry whole).
     pub fn requeue_front(&self, items: Vec<Queued<Pending>>) {
-        self.lock().requeue_front(items);
+        self.with(|q| q.requeue_front(items));
         self.wake.notify_one();
     }
 }
@@ -140,6 +152,8 @@ pub(crate) struct StageContext {
     pub dispatcher: Arc<Dispatcher>,
     /// Batch limits.
     pub settings: BatchSettings,
+    /// This (model, stage)'s metrics.
+    pub metrics: Arc<StageMetrics>,
 }
 
 impl StageContext {
@@ -167,13 +181,13 @@ pub(crate) async fn run_batcher(ctx: Arc<StageContext>, mut shutdown: watch::Rec
             break;
         }
         let now = Instant::now();
-        let (len, oldest) = {
-            let mut queue = ctx.queue.lock();
-            for entry in queue.sweep_expired(now) {
-                answer_expired(entry, stage);
-            }
-            (queue.len(), queue.oldest_enqueued())
-        };
+        let (expired, len, oldest) = ctx.queue.with(|queue| {
+            let expired = queue.sweep_expired(now);
+            (expired, queue.len(), queue.oldest_enqueued())
+        });
+        for entry in expired {
+            answer_expired(entry, stage);
+        }
         let Some(oldest) = oldest.filter(|_| len > 0) else {
             wait(&ctx.wake, &mut shutdown, None).await;
             continue;
@@ -205,17 +219,19 @@ pub(crate) async fn run_batcher(ctx: Arc<StageContext>, mut shutdown: watch::Rec
             max_items: lease.items(),
             max_bytes: ctx.settings.max_bytes,
         };
-        let popped = ctx.queue.lock().pop_batch(
-            limits,
-            Instant::now(),
-            |p| !p.reply.is_closed(),
-            Pending::cost,
-        );
+        let popped_at = Instant::now();
+        let popped = ctx.queue.with(|queue| {
+            queue.pop_batch(limits, popped_at, |p| !p.reply.is_closed(), Pending::cost)
+        });
         for entry in popped.expired {
             answer_expired(entry, stage);
         }
         if popped.batch.is_empty() {
             continue;
+        }
+        for entry in &popped.batch {
+            ctx.metrics
+                .dequeued(popped_at.saturating_duration_since(entry.enqueued));
         }
         lease.shrink_to(popped.batch.len());
         let ctx2 = Arc::clone(&ctx);
@@ -226,7 +242,7 @@ pub(crate) async fn run_batcher(ctx: Arc<StageContext>, mut shutdown: watch::Rec
 
 /// Answers every queued item `unavailable`: the stage has no live replica.
 fn fail_queued_unavailable(ctx: &StageContext) {
-    let drained = ctx.queue.lock().drain();
+    let drained = ctx.queue.with(|queue| queue.drain());
     if drained.is_empty() {
         return;
     }

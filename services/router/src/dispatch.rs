@@ -44,14 +44,13 @@ use zenoh::Session;
 
 use crate::admission::Queued;
 use crate::batcher::{answer_expired, unavailable, Pending, StageContext, StageDone, StageResult};
-use crate::metrics::Metrics;
 use crate::replicas::{Lease, RetryOutcome};
 
 /// Grace added to a batch query's Zenoh timeout beyond the latest deadline, so the router's own
 /// deadline timer (which knows which items are still waiting) always fires first.
 const QUERY_TIMEOUT_GRACE: Duration = Duration::from_millis(50);
 
-/// What every dispatch needs: the session, limits, retry budget, metrics and batch ids.
+/// What every dispatch needs: the session, limits, retry budget and batch ids.
 pub(crate) struct Dispatcher {
     /// The router's Zenoh session.
     pub session: Session,
@@ -59,19 +58,16 @@ pub(crate) struct Dispatcher {
     pub limits: Limits,
     /// Most attempts per batch item.
     pub max_attempts: u32,
-    /// Counters.
-    pub metrics: Arc<Metrics>,
     next_batch_id: AtomicU64,
 }
 
 impl Dispatcher {
     /// A dispatcher on `session`.
-    pub fn new(session: Session, limits: Limits, max_attempts: u32, metrics: Arc<Metrics>) -> Self {
+    pub fn new(session: Session, limits: Limits, max_attempts: u32) -> Self {
         Dispatcher {
             session,
             limits,
             max_attempts: max_attempts.max(1),
-            metrics,
             next_batch_id: AtomicU64::new(1),
         }
     }
@@ -165,9 +161,15 @@ pub(crate) async fn run_batch(
         }
         attempts += 1;
         tried.push(lease.replica());
-        d.metrics.batch_sent(stage, batch.len());
+        ctx.metrics.batch_sent(batch.len());
         let sent_at = Instant::now();
-        let failure = match attempt(&ctx, &mut lease, &mut batch, &mut shutdown).await {
+        let result = attempt(&ctx, &mut lease, &mut batch, &mut shutdown).await;
+        let replied = matches!(
+            &result,
+            Ok(_) | Err(Failure::Worker(_) | Failure::BadReply(_))
+        );
+        ctx.metrics.batch_ended(replied.then(|| sent_at.elapsed()));
+        let failure = match result {
             Ok((reply, per_item)) => {
                 deliver(&ctx, batch, reply, per_item, sent_at);
                 return;
@@ -179,7 +181,7 @@ pub(crate) async fn run_batch(
             model = %ctx.model, %stage, %worker, items = batch.len(), attempt = attempts,
             failure = ?failure, "batch attempt failed"
         );
-        d.metrics.batch_failed(stage);
+        ctx.metrics.batch_failed();
         // Release the failed replica's load before choosing the next one.
         drop(lease);
         if !keep_live(&mut batch, stage) {
@@ -194,11 +196,11 @@ pub(crate) async fn run_batch(
             .retry_lease(&ctx.model, stage, &tried, batch.len())
         {
             RetryOutcome::Leased(next) => {
-                d.metrics.batch_retried(stage);
+                ctx.metrics.batch_retried();
                 lease = next;
             }
             RetryOutcome::TooBig => {
-                d.metrics.batch_retried(stage);
+                ctx.metrics.batch_retried();
                 for q in &mut batch {
                     q.item.attempts = attempts;
                 }

@@ -27,7 +27,10 @@
 //! - [`replicas`]: liveliness discovery, least-outstanding-work choice, leases;
 //! - `dispatch`: one batch to one replica, failover and retries, per-item fan-out;
 //! - `server`: the queryable and the per-request responder (deadline timer, one reply);
-//! - [`metrics`]: every counter in one place;
+//! - [`metrics`]: the metric catalog (notes/metrics-contract.md) and its handles, registered in
+//!   the router's own registry ([`RouterHandle::registry`]), with readiness
+//!   ([`RouterHandle::readiness`]: a live replica for every stage of every served model) for
+//!   `/readyz`;
 //! - [`client`]: the robot side, for simulated fleets and tests.
 //!
 //! Entry points: [`run`] (serve until a shutdown future resolves) and [`start`] (serve in the
@@ -73,7 +76,7 @@ use zenoh::Session;
 
 use crate::batcher::{BatchSettings, StageContext, StageQueue};
 use crate::dispatch::Dispatcher;
-use crate::metrics::{Metrics, MetricsSnapshot};
+use crate::metrics::{MetricsSnapshot, RouterMetrics};
 use crate::model::ModelSpec;
 use crate::replicas::ReplicaSet;
 use crate::server::{ServedPipeline, Shared};
@@ -111,6 +114,9 @@ pub struct RouterConfig {
     /// Most requests being handled at once, queued or not (default 1024); beyond it a request is
     /// answered `overloaded` before its payload is decoded.
     pub max_requests: usize,
+    /// Whether requests and batches are recorded in the metrics (default true). Off only to
+    /// measure what recording costs; replica gauges and readiness are kept either way.
+    pub record_metrics: bool,
 }
 
 impl RouterConfig {
@@ -127,6 +133,7 @@ impl RouterConfig {
             default_timeout: Duration::from_secs(1),
             max_attempts: 3,
             max_requests: 1024,
+            record_metrics: true,
         }
     }
 
@@ -333,9 +340,30 @@ impl RouterHandle {
         }
     }
 
-    /// A copy of the router's counters.
+    /// A copy of the router's counters (zeros while `record_metrics` is off).
     pub fn metrics(&self) -> MetricsSnapshot {
         self.shared.metrics.snapshot()
+    }
+
+    /// The registry holding the router's metrics, to hand to a [`vla_telemetry::Exporter`].
+    pub fn registry(&self) -> prometheus::Registry {
+        self.shared.metrics.registry().clone()
+    }
+
+    /// Ready while every stage of every served model has a live replica (`/readyz`).
+    pub fn readiness(&self) -> vla_telemetry::Readiness {
+        vla_telemetry::Readiness::from_watch(self.shared.replicas.watch_ready())
+    }
+
+    /// Whether every stage of every served model has a live replica now.
+    pub fn is_ready(&self) -> bool {
+        self.shared.replicas.is_ready()
+    }
+
+    /// Resolves once readiness equals `ready`; callers bound it with a timeout.
+    pub async fn wait_for_readiness(&self, ready: bool) {
+        let mut rx = self.shared.replicas.watch_ready();
+        let _ = rx.wait_for(|r| *r == ready).await;
     }
 
     /// Stops taking queries, answers every request still being handled (`unavailable`), and
@@ -381,22 +409,31 @@ pub async fn start(session: Session, config: RouterConfig) -> Result<RouterHandl
     }
 
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
-    let metrics = Arc::new(Metrics::default());
     let mut wakes = Vec::new();
     for spec in &specs {
         for stage in &spec.stages {
             wakes.push((spec.id.clone(), stage.stage, Arc::new(Notify::new())));
         }
     }
+    let served: Vec<(String, Stage)> = wakes.iter().map(|(m, s, _)| (m.clone(), *s)).collect();
+    let metrics = Arc::new(RouterMetrics::new(&served, config.record_metrics)?);
     let replicas = Arc::new(ReplicaSet::new(
         &config.fleet,
         wakes.iter().map(|(m, s, w)| (m.clone(), *s, Arc::clone(w))),
     ));
+    let stage_metrics = |model: &str, stage: Stage| {
+        metrics.stage(model, stage).ok_or_else(|| {
+            RouterError::Internal(format!("no metrics for the {stage} stage of {model:?}"))
+        })
+    };
+    for (model, stage) in &served {
+        replicas.track_live(model, *stage, stage_metrics(model, *stage)?.live_replicas());
+    }
+    replicas.track_ready(metrics.ready_gauge());
     let dispatcher = Arc::new(Dispatcher::new(
         session.clone(),
         config.limits.clone(),
         config.max_attempts,
-        Arc::clone(&metrics),
     ));
     let settings = BatchSettings {
         max_batch: config.max_batch,
@@ -424,11 +461,17 @@ pub async fn start(session: Session, config: RouterConfig) -> Result<RouterHandl
     let mut models = HashMap::new();
     for spec in specs {
         let mut queues = Vec::with_capacity(spec.stages.len());
+        let mut per_stage = Vec::with_capacity(spec.stages.len());
         for stage in &spec.stages {
             let Some((_, _, wake)) = wakes.next() else {
                 return Err(RouterError::Internal("stage wake-ups out of step".into()));
             };
-            let queue = Arc::new(StageQueue::new(config.queue_capacity, Arc::clone(&wake)));
+            let m = stage_metrics(&spec.id, stage.stage)?;
+            let queue = Arc::new(StageQueue::new(
+                config.queue_capacity,
+                Arc::clone(&wake),
+                Arc::clone(&m),
+            ));
             let ctx = Arc::new(StageContext {
                 model: spec.id.clone(),
                 spec: stage.clone(),
@@ -437,11 +480,18 @@ pub async fn start(session: Session, config: RouterConfig) -> Result<RouterHandl
                 replicas: Arc::clone(&replicas),
                 dispatcher: Arc::clone(&dispatcher),
                 settings,
+                metrics: Arc::clone(&m),
             });
             tasks.spawn(batcher::run_batcher(ctx, shutdown_rx.clone()));
             queues.push(queue);
+            per_stage.push(m);
         }
-        models.insert(spec.id.clone(), Arc::new(ServedPipeline { spec, queues }));
+        let pipeline = ServedPipeline {
+            spec,
+            queues,
+            stage_metrics: per_stage,
+        };
+        models.insert(pipeline.spec.id.clone(), Arc::new(pipeline));
     }
 
     let shared = Arc::new(Shared {

@@ -26,6 +26,7 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
 
+use prometheus::IntGauge;
 use tokio::sync::{watch, Notify};
 use vla_mesh_protocol::{Stage, WorkerToken};
 use zenoh::sample::SampleKind;
@@ -90,11 +91,17 @@ struct StageReplicas {
     replicas: Vec<Replica>,
     wake: Arc<Notify>,
     count: watch::Sender<usize>,
+    live: Option<IntGauge>,
 }
 
 impl StageReplicas {
     fn publish(&self) {
-        self.count.send_replace(self.replicas.len());
+        let n = self.replicas.len();
+        // The gauge before the count, so whoever wakes on the count reads the same number.
+        if let Some(gauge) = &self.live {
+            gauge.set(i64::try_from(n).unwrap_or(i64::MAX));
+        }
+        self.count.send_replace(n);
         self.wake.notify_one();
     }
 }
@@ -104,12 +111,25 @@ struct State {
     stages: HashMap<StageKey, StageReplicas>,
     next_id: ReplicaId,
     choices: u64,
+    ready_gauge: Option<IntGauge>,
+}
+
+impl State {
+    /// Recomputes readiness (every served stage has a replica) after a change.
+    fn publish_ready(&self, ready: &watch::Sender<bool>) {
+        let now = !self.stages.is_empty() && self.stages.values().all(|s| !s.replicas.is_empty());
+        ready.send_if_modified(|r| std::mem::replace(r, now) != now);
+        if let Some(gauge) = &self.ready_gauge {
+            gauge.set(i64::from(now));
+        }
+    }
 }
 
 /// Every replica of every served (model, stage), with its load.
 pub struct ReplicaSet {
     fleet: String,
     state: Mutex<State>,
+    ready: watch::Sender<bool>,
 }
 
 /// The result of asking for a replica with room.
@@ -149,13 +169,41 @@ impl ReplicaSet {
                     replicas: Vec::new(),
                     wake,
                     count: watch::Sender::new(0),
+                    live: None,
                 },
             );
         }
         ReplicaSet {
             fleet: fleet.to_owned(),
             state: Mutex::new(state),
+            ready: watch::Sender::new(false),
         }
+    }
+
+    /// Mirrors the live replica count of (model, stage) into `gauge` from now on.
+    pub(crate) fn track_live(&self, model: &str, stage: Stage, gauge: IntGauge) {
+        let mut state = self.lock();
+        if let Some(s) = state.stages.get_mut(&key(model, stage)) {
+            gauge.set(i64::try_from(s.replicas.len()).unwrap_or(i64::MAX));
+            s.live = Some(gauge);
+        }
+    }
+
+    /// Mirrors readiness into `gauge` (1 ready, 0 not) from now on.
+    pub(crate) fn track_ready(&self, gauge: IntGauge) {
+        let mut state = self.lock();
+        state.ready_gauge = Some(gauge);
+        state.publish_ready(&self.ready);
+    }
+
+    /// Whether every served (model, stage) has at least one live replica.
+    pub fn is_ready(&self) -> bool {
+        *self.ready.borrow()
+    }
+
+    /// A receiver of [`Self::is_ready`], updated on every replica change.
+    pub fn watch_ready(&self) -> watch::Receiver<bool> {
+        self.ready.subscribe()
     }
 
     fn lock(&self) -> MutexGuard<'_, State> {
@@ -209,28 +257,40 @@ impl ReplicaSet {
             stage_key,
             gone: watch::Sender::new(false),
         });
-        stage.publish();
         state.next_id += 1;
+        // Readiness first, so whoever wakes on the count sees readiness already updated.
+        state.publish_ready(&self.ready);
+        if let Some(stage) = state.stages.get(&skey) {
+            stage.publish();
+        }
         true
     }
 
     /// Handles a Delete of liveliness key `key`: removes the replica and signals its leases.
     pub fn on_delete(&self, key: &str) -> bool {
         let mut state = self.lock();
-        for stage in state.stages.values_mut() {
+        let mut removed = None;
+        for (skey, stage) in state.stages.iter_mut() {
             if let Some(pos) = stage.replicas.iter().position(|r| r.liveliness_key == key) {
-                let replica = stage.replicas.swap_remove(pos);
-                tracing::info!(
-                    model = %replica.token.model, stage = %replica.token.stage,
-                    worker = %replica.token.worker_id,
-                    in_flight = replica.load.batches, "replica down"
-                );
-                replica.gone.send_replace(true);
-                stage.publish();
-                return true;
+                removed = Some((skey.clone(), stage.replicas.swap_remove(pos)));
+                break;
             }
         }
-        false
+        let Some((skey, replica)) = removed else {
+            return false;
+        };
+        tracing::info!(
+            model = %replica.token.model, stage = %replica.token.stage,
+            worker = %replica.token.worker_id,
+            in_flight = replica.load.batches, "replica down"
+        );
+        // Readiness first, so whoever wakes on the count or the lease sees it already updated.
+        state.publish_ready(&self.ready);
+        replica.gone.send_replace(true);
+        if let Some(stage) = state.stages.get(&skey) {
+            stage.publish();
+        }
+        true
     }
 
     /// Live replicas of (model, stage).
@@ -594,6 +654,36 @@ mod tests {
             .loads("m", Stage::Flow)
             .iter()
             .all(|(_, l)| l.outstanding == 0 && l.batches == 0));
+    }
+
+    #[test]
+    fn ready_means_every_served_stage_has_a_replica_and_the_gauges_follow() {
+        let wake = Arc::new(Notify::new());
+        let set = ReplicaSet::new(
+            "f",
+            [
+                ("m".to_owned(), Stage::Llm, Arc::clone(&wake)),
+                ("m".to_owned(), Stage::Flow, Arc::clone(&wake)),
+            ],
+        );
+        let live = IntGauge::new("live", "l").unwrap();
+        let ready = IntGauge::new("ready", "r").unwrap();
+        set.track_live("m", Stage::Flow, live.clone());
+        set.track_ready(ready.clone());
+        let llm = WorkerToken::new("f", Stage::Llm, "m", "l", 4)
+            .unwrap()
+            .key()
+            .unwrap();
+        assert!(!set.is_ready());
+        set.on_put(&token("a", 4));
+        assert_eq!((live.get(), ready.get(), set.is_ready()), (1, 0, false));
+        set.on_put(&llm);
+        assert_eq!((ready.get(), set.is_ready()), (1, true));
+        set.on_put(&token("b", 4));
+        set.on_delete(&token("a", 4));
+        assert_eq!((live.get(), ready.get()), (1, 1));
+        set.on_delete(&token("b", 4));
+        assert_eq!((live.get(), ready.get(), set.is_ready()), (0, 0, false));
     }
 
     #[tokio::test]

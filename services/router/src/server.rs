@@ -29,6 +29,7 @@
 //! `InferReply` frame through `reply_err` instead.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -44,10 +45,10 @@ use zenoh::query::{Query, Queryable};
 use zenoh::Wait;
 
 use crate::admission::Rejection;
-use crate::batcher::{unavailable, Pending, StageQueue};
+use crate::batcher::{unavailable, Pending, StageDone, StageQueue};
 use crate::dispatch::millis;
-use crate::metrics::Metrics;
-use crate::model::ModelSpec;
+use crate::metrics::{ModelMetrics, RouterMetrics, StageMetrics};
+use crate::model::{ModelSpec, StageSpec};
 use crate::replicas::ReplicaSet;
 use crate::validation::{validate, ValidRequest};
 use crate::RouterError;
@@ -58,7 +59,22 @@ pub(crate) struct ServedPipeline {
     pub spec: ModelSpec,
     /// The stage queues, aligned with `spec.stages`.
     pub queues: Vec<Arc<StageQueue>>,
+    /// The stages' metrics, aligned with `spec.stages`.
+    pub stage_metrics: Vec<Arc<StageMetrics>>,
 }
+
+impl ServedPipeline {
+    /// Counts an item refused with `code` at stage `index` of the pipeline (none when the
+    /// request was not at a stage).
+    fn rejected_at(&self, index: usize, code: ErrorCode) {
+        if let Some(m) = self.stage_metrics.get(index) {
+            m.rejected(code);
+        }
+    }
+}
+
+/// No stage yet, for the stage tracker of [`handle`].
+const NO_STAGE: usize = usize::MAX;
 
 /// What every request task shares.
 pub(crate) struct Shared {
@@ -66,8 +82,8 @@ pub(crate) struct Shared {
     pub models: HashMap<String, Arc<ServedPipeline>>,
     /// All replicas.
     pub replicas: Arc<ReplicaSet>,
-    /// Counters.
-    pub metrics: Arc<Metrics>,
+    /// Every metric handle.
+    pub metrics: Arc<RouterMetrics>,
     /// Frame limits for requests.
     pub limits: Limits,
     /// Budget for requests with `timeout_ms` 0.
@@ -94,7 +110,7 @@ pub(crate) async fn serve(queryable: Queryable<FifoChannelHandler<Query>>, share
             },
             _ = shutdown.wait_for(|s| *s) => break,
         };
-        let responder = Responder::new(query, Instant::now(), Arc::clone(&shared.metrics));
+        let responder = Responder::new(query, Instant::now(), &shared.metrics);
         match Arc::clone(&shared.requests).try_acquire_owned() {
             Ok(permit) => {
                 tokio::spawn(handle(Arc::clone(&shared), responder, permit));
@@ -170,12 +186,17 @@ async fn handle(shared: Arc<Shared>, responder: Responder, _permit: OwnedSemapho
     let timeout = valid.timeout;
     let deadline = responder.arrival + timeout;
     let mut shutdown = shared.shutdown.clone();
+    // Which stage the walk is at, so a deadline that cancels it is counted against that stage.
+    let at_stage = AtomicUsize::new(NO_STAGE);
     let outcome = tokio::select! {
         biased;
-        outcome = walk(&shared, &pipeline, valid, deadline) => outcome,
-        _ = tokio::time::sleep_until(deadline.into()) => Err(RouterError::DeadlineExceeded {
-            timeout_ms: u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX),
-        }.body()),
+        outcome = walk(&shared, &pipeline, valid, deadline, &at_stage) => outcome,
+        _ = tokio::time::sleep_until(deadline.into()) => {
+            pipeline.rejected_at(at_stage.load(Ordering::Relaxed), ErrorCode::DeadlineExceeded);
+            Err(RouterError::DeadlineExceeded {
+                timeout_ms: u64::try_from(timeout.as_millis()).unwrap_or(u64::MAX),
+            }.body())
+        }
         _ = shutdown.wait_for(|s| *s) => Err(RouterError::ShuttingDown.body()),
     };
     responder.send(request_id, outcome).await;
@@ -229,21 +250,25 @@ fn check(
     (request_id, result)
 }
 
-/// Walks a valid request through its model's pipeline, stage by stage.
+/// Walks a valid request through its model's pipeline, stage by stage, counting a refusal
+/// against the stage that gave it; `at_stage` tracks the stage being waited on.
 async fn walk(
     shared: &Shared,
     pipeline: &ServedPipeline,
     valid: ValidRequest,
     deadline: Instant,
+    at_stage: &AtomicUsize,
 ) -> Outcome {
     let model = &pipeline.spec.id;
     let timeout_ms = u64::try_from(valid.timeout.as_millis()).unwrap_or(u64::MAX);
-    if let Some(spec) = pipeline
+    if let Some((index, spec)) = pipeline
         .spec
         .stages
         .iter()
-        .find(|s| shared.replicas.count(model, s.stage) == 0)
+        .enumerate()
+        .find(|(_, s)| shared.replicas.count(model, s.stage) == 0)
     {
+        pipeline.rejected_at(index, ErrorCode::Unavailable);
         return Err(unavailable(model, spec.stage));
     }
     let ValidRequest {
@@ -256,18 +281,14 @@ async fn walk(
         ..
     } = valid;
     let mut timings = Vec::with_capacity(pipeline.spec.stages.len());
-    for (spec, queue) in pipeline.spec.stages.iter().zip(&pipeline.queues) {
-        let mut inputs = Vec::with_capacity(spec.inputs.len());
-        for input in &spec.inputs {
-            match take(&mut bag, input.name) {
-                Some(tensor) => inputs.push(tensor),
-                None if input.required => {
-                    let msg = format!("no {:?} tensor for the {} stage", input.name, spec.stage);
-                    return Err(RouterError::Internal(msg).body());
-                }
-                None => {}
-            }
-        }
+    for (index, (spec, queue)) in pipeline
+        .spec
+        .stages
+        .iter()
+        .zip(&pipeline.queues)
+        .enumerate()
+    {
+        at_stage.store(index, Ordering::Relaxed);
         let item = BatchItem {
             request_id,
             robot_id: robot_id.clone(),
@@ -275,38 +296,71 @@ async fn walk(
             task_id,
             instruction: instruction.clone(),
         };
-        let (tx, rx) = oneshot::channel();
-        let pending = Pending {
-            item,
-            inputs,
-            reply: tx,
-            attempts: 0,
-        };
-        if let Err(reason) = queue.push(pending, deadline) {
-            let err = match reason {
-                Rejection::Full { capacity } => RouterError::Overloaded {
-                    what: format!("the {} queue of model {model:?}", spec.stage),
-                    limit: capacity,
-                },
-                Rejection::Expired => RouterError::DeadlineExceeded { timeout_ms },
-            };
-            return Err(err.body());
-        }
-        let done = match rx.await {
-            Ok(result) => result?,
-            // The item was dropped unanswered: past its deadline, or the router is stopping.
-            Err(_) if Instant::now() >= deadline => {
-                return Err(RouterError::DeadlineExceeded { timeout_ms }.body())
+        let step = through_stage(model, spec, queue, item, &mut bag, deadline, timeout_ms).await;
+        let done = match step {
+            Ok(done) => done,
+            Err(body) => {
+                pipeline.rejected_at(index, body.code);
+                return Err(body);
             }
-            Err(_) => return Err(RouterError::ShuttingDown.body()),
         };
         timings.push(done.timing);
         bag.extend(done.outputs);
     }
+    at_stage.store(NO_STAGE, Ordering::Relaxed);
     let name = pipeline.spec.result_tensor();
     match take(&mut bag, name) {
         Some(result) => Ok((timings, result)),
         None => Err(RouterError::Internal(format!("the pipeline produced no {name:?}")).body()),
+    }
+}
+
+/// One stage of the walk: moves the stage's inputs out of `bag` into a queued item and awaits
+/// its result.
+async fn through_stage(
+    model: &str,
+    spec: &StageSpec,
+    queue: &StageQueue,
+    item: BatchItem,
+    bag: &mut Vec<WireTensor>,
+    deadline: Instant,
+    timeout_ms: u64,
+) -> Result<StageDone, ErrorBody> {
+    let mut inputs = Vec::with_capacity(spec.inputs.len());
+    for input in &spec.inputs {
+        match take(bag, input.name) {
+            Some(tensor) => inputs.push(tensor),
+            None if input.required => {
+                let msg = format!("no {:?} tensor for the {} stage", input.name, spec.stage);
+                return Err(RouterError::Internal(msg).body());
+            }
+            None => {}
+        }
+    }
+    let (tx, rx) = oneshot::channel();
+    let pending = Pending {
+        item,
+        inputs,
+        reply: tx,
+        attempts: 0,
+    };
+    if let Err(reason) = queue.push(pending, deadline) {
+        let err = match reason {
+            Rejection::Full { capacity } => RouterError::Overloaded {
+                what: format!("the {} queue of model {model:?}", spec.stage),
+                limit: capacity,
+            },
+            Rejection::Expired => RouterError::DeadlineExceeded { timeout_ms },
+        };
+        return Err(err.body());
+    }
+    match rx.await {
+        Ok(result) => result,
+        // The item was dropped unanswered: past its deadline, or the router is stopping.
+        Err(_) if Instant::now() >= deadline => {
+            Err(RouterError::DeadlineExceeded { timeout_ms }.body())
+        }
+        Err(_) => Err(RouterError::ShuttingDown.body()),
     }
 }
 
@@ -320,12 +374,13 @@ pub(crate) struct Responder {
     query: Option<Query>,
     key: Option<InferKey>,
     arrival: Instant,
-    metrics: Arc<Metrics>,
+    metrics: Arc<ModelMetrics>,
 }
 
 impl Responder {
-    fn new(query: Query, arrival: Instant, metrics: Arc<Metrics>) -> Self {
+    fn new(query: Query, arrival: Instant, metrics: &RouterMetrics) -> Self {
         let key = keys::parse_infer(query.key_expr().as_str()).ok();
+        let metrics = metrics.model(key.as_ref().map_or("", |k| k.model.as_str()));
         Responder {
             query: Some(query),
             key,

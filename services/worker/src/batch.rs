@@ -12,8 +12,11 @@
 use std::time::Instant;
 
 use tokio::sync::mpsc::{self, error::TrySendError};
+use vla_mesh_protocol::ErrorCode;
 use zenoh::query::Query;
 use zenoh::Wait;
+
+use crate::metrics::WorkerMetrics;
 
 /// A query waiting for a compute slot. Holding it keeps the query open: Zenoh sends the final
 /// response only when the last clone of a `Query` is dropped.
@@ -29,14 +32,17 @@ pub(crate) struct Admission {
     tx: mpsc::Sender<Pending>,
     overloaded: Vec<u8>,
     closed: Vec<u8>,
+    metrics: WorkerMetrics,
 }
 
 /// A queue of `depth` slots (at least 1). `overloaded` and `closed` are the pre-encoded
-/// `reply_err` frames for a full queue and for a worker shutting down.
+/// `reply_err` frames for a full queue and for a worker shutting down; refusals are counted in
+/// `metrics`.
 pub(crate) fn queue(
     depth: usize,
     overloaded: Vec<u8>,
     closed: Vec<u8>,
+    metrics: WorkerMetrics,
 ) -> (Admission, mpsc::Receiver<Pending>) {
     // tokio's channel panics on 0; WorkerConfig::validate refuses 0 before we get here.
     let (tx, rx) = mpsc::channel(depth.max(1));
@@ -45,6 +51,7 @@ pub(crate) fn queue(
             tx,
             overloaded,
             closed,
+            metrics,
         },
         rx,
     )
@@ -61,9 +68,13 @@ impl Admission {
             Ok(()) => {}
             Err(TrySendError::Full(pending)) => {
                 tracing::debug!("queue full: answering overloaded");
+                self.metrics.batch_refused(ErrorCode::Overloaded);
                 refuse(&pending.query, &self.overloaded);
             }
-            Err(TrySendError::Closed(pending)) => refuse(&pending.query, &self.closed),
+            Err(TrySendError::Closed(pending)) => {
+                self.metrics.batch_refused(ErrorCode::Unavailable);
+                refuse(&pending.query, &self.closed);
+            }
         }
     }
 }
@@ -75,11 +86,17 @@ pub(crate) fn refuse(query: &Query, frame: &[u8]) {
     }
 }
 
-/// Closes the queue and answers everything still in it with `frame`; returns how many.
-pub(crate) fn refuse_remaining(rx: &mut mpsc::Receiver<Pending>, frame: &[u8]) -> usize {
+/// Closes the queue and answers everything still in it with `frame` (`unavailable`); returns
+/// how many.
+pub(crate) fn refuse_remaining(
+    rx: &mut mpsc::Receiver<Pending>,
+    frame: &[u8],
+    metrics: &WorkerMetrics,
+) -> usize {
     rx.close();
     let mut refused = 0;
     while let Ok(pending) = rx.try_recv() {
+        metrics.batch_refused(ErrorCode::Unavailable);
         refuse(&pending.query, frame);
         refused += 1;
     }

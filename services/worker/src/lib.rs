@@ -62,9 +62,20 @@
 //! - `worker` owns the Zenoh side: the queryables, the liveliness token, the serving loop.
 //! - `batch` is the bounded queue between Zenoh's callback and the serving loop.
 //! - `process` turns one request frame into one reply frame (no Zenoh, no async).
+//! - [`metrics`]: the worker's metric catalog (notes/metrics-contract.md) and its readiness
+//!   (`/readyz`: the stage loaded and discoverable), built before loading so a metrics listener
+//!   can run while a checkpoint is read ([`start_with_metrics`]).
+//!
+//! # Precision
+//!
+//! [`WorkerConfig::precision`] (`--precision f32|bf16`) picks the runtime's arithmetic: exact
+//! f32 on faer, or bf16 Linear products with f32 accumulation on the GEMM kernel
+//! `vla_runtime::precision` picks for this CPU. The choice is logged at start, announced in
+//! `WorkerInfo.kernel`, and exported as `vla_worker_kernel_info{stage, precision, kernel} 1`.
 #![deny(missing_docs)]
 
 mod batch;
+pub mod metrics;
 mod process;
 pub mod stages;
 mod worker;
@@ -75,8 +86,10 @@ use std::path::{Path, PathBuf};
 #[cfg(doc)]
 use vla_mesh_protocol::{keys, ItemResult};
 use vla_mesh_protocol::{ErrorBody, ErrorCode, Limits, ProtocolError, Stage, WorkerToken};
+use vla_runtime::precision::Precision;
 use vla_runtime::RuntimeError;
 
+pub use metrics::WorkerMetrics;
 pub use worker::WorkerHandle;
 
 /// Default fleet name.
@@ -117,6 +130,8 @@ pub struct WorkerConfig {
     pub flow_steps: usize,
     /// Frame limits applied when decoding requests.
     pub limits: Limits,
+    /// The arithmetic the stage computes in (default f32, the golden fixtures' chain).
+    pub precision: Precision,
 }
 
 impl WorkerConfig {
@@ -135,6 +150,7 @@ impl WorkerConfig {
             max_batch: DEFAULT_MAX_BATCH,
             flow_steps: DEFAULT_FLOW_STEPS,
             limits: Limits::default(),
+            precision: Precision::F32,
         }
     }
 
@@ -195,16 +211,28 @@ fn default_worker_id(stage: Stage) -> String {
 /// Loads the stage, declares its queryables and token, and returns a handle to stop it.
 ///
 /// Returns once the worker is discoverable. The stage's weights are loaded on a blocking thread.
+/// Its metrics go to a registry of its own ([`WorkerHandle::metrics`]).
 pub async fn start(
     session: zenoh::Session,
     config: WorkerConfig,
 ) -> Result<WorkerHandle, WorkerError> {
+    let metrics = WorkerMetrics::register(&vla_telemetry::registry(), &config)?;
+    start_with_metrics(session, config, metrics).await
+}
+
+/// [`start`], recording into `metrics` (built beforehand with [`WorkerMetrics::register`], so
+/// its registry and readiness can be served while the stage loads).
+pub async fn start_with_metrics(
+    session: zenoh::Session,
+    config: WorkerConfig,
+    metrics: WorkerMetrics,
+) -> Result<WorkerHandle, WorkerError> {
     config.validate()?;
     match config.stage {
-        Stage::Vision => worker::start::<stages::vision::Vision>(session, config).await,
-        Stage::Llm => worker::start::<stages::llm::Llm>(session, config).await,
-        Stage::Flow => worker::start::<stages::flow::Flow>(session, config).await,
-        Stage::Vat => worker::start::<stages::vat::Vat>(session, config).await,
+        Stage::Vision => worker::start::<stages::vision::Vision>(session, config, metrics).await,
+        Stage::Llm => worker::start::<stages::llm::Llm>(session, config, metrics).await,
+        Stage::Flow => worker::start::<stages::flow::Flow>(session, config, metrics).await,
+        Stage::Vat => worker::start::<stages::vat::Vat>(session, config, metrics).await,
     }
 }
 
@@ -219,6 +247,17 @@ pub async fn run(
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), WorkerError> {
     let handle = start(session, config).await?;
+    handle.serve_until(shutdown).await
+}
+
+/// [`run`], recording into `metrics`.
+pub async fn run_with_metrics(
+    session: zenoh::Session,
+    config: WorkerConfig,
+    metrics: WorkerMetrics,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), WorkerError> {
+    let handle = start_with_metrics(session, config, metrics).await?;
     handle.serve_until(shutdown).await
 }
 

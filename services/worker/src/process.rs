@@ -13,9 +13,11 @@ use std::time::{Duration, Instant};
 
 use vla_mesh_protocol::messages::{pack_item_tensors, split_item_tensors};
 use vla_mesh_protocol::{
-    decode, encode, ErrorBody, ItemResult, Limits, StageBatchReply, StageBatchRequest, WireTensor,
+    decode, encode, ErrorBody, ErrorCode, ItemResult, Limits, StageBatchReply, StageBatchRequest,
+    WireTensor,
 };
 
+use crate::metrics::WorkerMetrics;
 use crate::stages::{compute_isolated, ItemTensors, Stage};
 use crate::WorkerError;
 
@@ -31,6 +33,8 @@ pub(crate) struct BatchContext<S> {
     pub max_batch: usize,
     /// Frame limits for decoding.
     pub limits: Limits,
+    /// Where batch outcomes and compute times are recorded.
+    pub metrics: WorkerMetrics,
 }
 
 /// The one answer to one query.
@@ -52,13 +56,16 @@ pub(crate) fn answer<S: Stage>(ctx: &BatchContext<S>, frame: &[u8], arrived: Ins
         Err(err) => {
             let err = WorkerError::Frame(err);
             tracing::warn!(worker = %ctx.worker_id, error = %err, "undecodable stage request");
+            ctx.metrics.batch_refused(err.code());
             return Answer::ReplyErr(error_frame(&ctx.worker_id, err.to_body()));
         }
     };
     let started = Instant::now();
+    let mut whole: Option<ErrorCode> = None;
     let outcomes = match run_batch(ctx, &request, tensors, arrived) {
         Ok(outcomes) => outcomes,
         Err(err) => {
+            whole = Some(err.code());
             tracing::warn!(
                 worker = %ctx.worker_id,
                 batch = request.batch_id,
@@ -69,8 +76,16 @@ pub(crate) fn answer<S: Stage>(ctx: &BatchContext<S>, frame: &[u8], arrived: Ins
             request.items.iter().map(|_| Err(body.clone())).collect()
         }
     };
-    let compute_ms = started.elapsed().as_secs_f32() * 1e3;
+    let seconds = started.elapsed().as_secs_f64();
+    let compute_ms = (seconds * 1e3) as f32;
     let failed = outcomes.iter().filter(|o| o.is_err()).count();
+    let item_codes: Vec<ErrorCode> = match whole {
+        Some(_) => Vec::new(),
+        None => outcomes
+            .iter()
+            .filter_map(|o| o.as_ref().err().map(|b| b.code))
+            .collect(),
+    };
     tracing::debug!(
         worker = %ctx.worker_id,
         batch = request.batch_id,
@@ -98,9 +113,16 @@ pub(crate) fn answer<S: Stage>(ctx: &BatchContext<S>, frame: &[u8], arrived: Ins
         compute_ms,
         items,
     };
+    let items = reply.items.len();
     match encode(&reply, &pack_item_tensors(per_item)) {
-        Ok(bytes) => Answer::Reply(bytes),
+        Ok(bytes) => {
+            ctx.metrics
+                .batch_computed(seconds, items, whole, item_codes);
+            Answer::Reply(bytes)
+        }
         Err(err) => {
+            ctx.metrics
+                .batch_computed(seconds, items, Some(ErrorCode::Internal), []);
             let err = WorkerError::Internal(format!(
                 "could not encode the reply to batch {}: {err}",
                 request.batch_id

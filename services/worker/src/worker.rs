@@ -27,6 +27,7 @@ use zenoh::query::{Query, Queryable};
 use zenoh::{Session, Wait};
 
 use crate::batch::{self, Pending};
+use crate::metrics::{kernel_label, WorkerMetrics};
 use crate::process::{self, Answer, BatchContext};
 use crate::stages::{weights_fingerprint, Stage};
 use crate::{WorkerConfig, WorkerError};
@@ -35,11 +36,17 @@ use crate::{WorkerConfig, WorkerError};
 #[derive(Debug)]
 pub struct WorkerHandle {
     token: WorkerToken,
+    metrics: WorkerMetrics,
     stop: watch::Sender<bool>,
     task: JoinHandle<Result<(), WorkerError>>,
 }
 
 impl WorkerHandle {
+    /// The worker's metrics: its registry and its readiness.
+    pub fn metrics(&self) -> &WorkerMetrics {
+        &self.metrics
+    }
+
     /// What the worker announces: fleet, stage, model, worker id and max items per batch.
     pub fn token(&self) -> &WorkerToken {
         &self.token
@@ -89,10 +96,11 @@ struct Declared {
     _session: Session,
 }
 
-/// Loads stage `S` and declares it on `session`; see the module docs.
+/// Loads stage `S` and declares it on `session`, recording into `metrics`; see the module docs.
 pub(crate) async fn start<S: Stage>(
     session: Session,
     config: WorkerConfig,
+    metrics: WorkerMetrics,
 ) -> Result<WorkerHandle, WorkerError> {
     let token = config.token()?;
     let stage_key = token.stage_key()?;
@@ -119,6 +127,15 @@ pub(crate) async fn start<S: Stage>(
     .await
     .map_err(|err| WorkerError::Internal(format!("loading the {} stage died: {err}", S::KIND)))??;
 
+    let precision = stage.precision();
+    let kernel = kernel_label(precision, stage.kernel());
+    tracing::info!(
+        stage = %S::KIND,
+        %precision,
+        kernel,
+        detection = %vla_runtime::precision::kernel_report(),
+        "compute kernel"
+    );
     tracing::info!(
         stage = %S::KIND,
         model = %config.model_id,
@@ -157,12 +174,17 @@ pub(crate) async fn start<S: Stage>(
             model: config.model_id.clone(),
             capacity: token.capacity,
             model_fingerprint: fingerprint,
-            kernel: KERNEL.to_owned(),
+            kernel: kernel.to_owned(),
         },
         &[],
     )?;
 
-    let (admission, queue) = batch::queue(config.queue_depth, overloaded, closed.clone());
+    let (admission, queue) = batch::queue(
+        config.queue_depth,
+        overloaded,
+        closed.clone(),
+        metrics.clone(),
+    );
     let stage_queryable = session
         .declare_queryable(stage_key)
         .callback(move |query| admission.admit(query))
@@ -185,6 +207,7 @@ pub(crate) async fn start<S: Stage>(
         worker_id,
         max_batch: config.max_batch,
         limits: config.limits.clone(),
+        metrics: metrics.clone(),
     });
     let declared = Declared {
         stage: stage_queryable,
@@ -200,16 +223,14 @@ pub(crate) async fn start<S: Stage>(
         closed,
     };
     let task = tokio::spawn(loop_.run(queue, declared, stop_rx));
+    metrics.serving(precision, kernel);
     Ok(WorkerHandle {
         token,
+        metrics,
         stop: stop_tx,
         task,
     })
 }
-
-/// The GEMM path the runtime computes with, for `WorkerInfo.kernel`: the runtime runs its
-/// matrix products on faer in f32 (the bf16 kernels crate is not wired into it yet).
-const KERNEL: &str = "faer-f32";
 
 fn key_expr(key: &str) -> Result<KeyExpr<'static>, WorkerError> {
     KeyExpr::try_from(key.to_owned())
@@ -254,6 +275,7 @@ impl<S: Stage> ServeLoop<S> {
             let ctx = Arc::clone(&self.ctx);
             let key = self.reply_key.clone();
             tokio::spawn(async move {
+                let computing = ctx.metrics.computing();
                 let Pending { query, arrived } = pending;
                 let computed =
                     tokio::task::spawn_blocking(move || {
@@ -263,6 +285,7 @@ impl<S: Stage> ServeLoop<S> {
                         }))
                         .unwrap_or_else(|_| {
                             let err = WorkerError::Internal("the batch handler panicked".into());
+                            ctx.metrics.batch_refused(err.code());
                             Answer::ReplyErr(process::error_frame(&ctx.worker_id, err.to_body()))
                         });
                         drop(frame);
@@ -272,6 +295,7 @@ impl<S: Stage> ServeLoop<S> {
                 if let Err(err) = computed {
                     tracing::error!(error = %err, "a batch task died before answering");
                 }
+                drop(computing);
                 drop(slot);
             });
         }
@@ -285,9 +309,10 @@ impl<S: Stage> ServeLoop<S> {
         slots: &Semaphore,
     ) -> Result<(), WorkerError> {
         let worker = &self.ctx.worker_id;
+        self.ctx.metrics.stopping();
         // From here on the callback answers new arrivals `unavailable` itself, so every query
         // that reaches this worker is answered even while it drains.
-        let refused = batch::refuse_remaining(&mut queue, &self.closed);
+        let refused = batch::refuse_remaining(&mut queue, &self.closed, &self.ctx.metrics);
         // Every slot back means every computing batch has replied.
         let drained = slots.acquire_many(self.capacity).await;
         drop(drained);

@@ -24,6 +24,8 @@ use vla_runtime::models::foundry_vla::{
 };
 use vla_runtime::noise::gaussian_noise;
 
+use vla_runtime::precision::{KernelKind, Precision};
+
 use super::{
     booleans, compute_error, expect_shape, finite_f32, invalid, load_foundry, output_f32,
     ItemTensors, Stage,
@@ -85,6 +87,14 @@ impl Stage for Flow {
             c.action_dim,
             self.steps
         )
+    }
+
+    fn precision(&self) -> Precision {
+        self.head.precision()
+    }
+
+    fn kernel(&self) -> Option<KernelKind> {
+        self.head.kernel()
     }
 
     fn validate(&self, item: &BatchItem, mut t: ItemTensors) -> Result<FlowInput, WorkerError> {

@@ -15,6 +15,8 @@ use vla_runtime::models::foundry_vla::{
     FoundryVlaConfig, LanguageModel, PromptInput, BACKBONE_PREFIX,
 };
 
+use vla_runtime::precision::{KernelKind, Precision};
+
 use super::{
     compute_error, expect_rank, finite_f32, integers, invalid, load_foundry, output_f32,
     ItemTensors, Stage,
@@ -58,6 +60,14 @@ impl Stage for Llm {
             c.cond_layers,
             c.llm.layers
         )
+    }
+
+    fn precision(&self) -> Precision {
+        self.model.precision()
+    }
+
+    fn kernel(&self) -> Option<KernelKind> {
+        self.model.kernel()
     }
 
     fn validate(&self, _: &BatchItem, mut t: ItemTensors) -> Result<LlmInput, WorkerError> {

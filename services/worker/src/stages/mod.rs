@@ -31,6 +31,7 @@ use std::path::{Path, PathBuf};
 
 use vla_mesh_protocol::{BatchItem, Stage as StageKind, WireTensor};
 use vla_runtime::models::foundry_vla::{weights_path, FoundryVlaConfig};
+use vla_runtime::precision::{KernelKind, Precision};
 use vla_runtime::weights::{WeightFile, Weights};
 use vla_runtime::RuntimeError;
 
@@ -53,6 +54,12 @@ pub trait Stage: Sized + Send + Sync + 'static {
 
     /// A one-line summary of what is served, for the start-up log.
     fn describe(&self) -> String;
+
+    /// The precision the stage's products run in (as loaded from [`WorkerConfig::precision`]).
+    fn precision(&self) -> Precision;
+
+    /// The bf16 GEMM kernel the stage's layers are packed for (`None` in f32).
+    fn kernel(&self) -> Option<KernelKind>;
 
     /// The weights file that [`weights_fingerprint`] identifies a replica's checkpoint by.
     fn weights_file(config: &WorkerConfig) -> PathBuf {
@@ -145,7 +152,8 @@ pub(crate) fn compute_error(stage: StageKind, source: RuntimeError) -> WorkerErr
     }
 }
 
-/// Reads a Foundry-VLA model folder's config and builds one stage from its weights.
+/// Reads a Foundry-VLA model folder's config and builds one stage from its weights, in
+/// [`WorkerConfig::precision`].
 ///
 /// The weights file is memory-mapped, so only the tensors `build` reads are paged in and
 /// copied: a vision worker never touches the LLM's bytes.
@@ -161,7 +169,7 @@ pub(crate) fn load_foundry<T>(
     };
     let cfg = FoundryVlaConfig::from_dir(dir).map_err(load_error)?;
     let file = WeightFile::open(&weights_path(dir)).map_err(load_error)?;
-    let root = file.weights().map_err(load_error)?;
+    let root = file.weights_with(config.precision).map_err(load_error)?;
     let stage = build(&cfg, &root).map_err(load_error)?;
     Ok((cfg, stage))
 }
@@ -351,6 +359,14 @@ mod tests {
 
         fn describe(&self) -> String {
             "doubler".into()
+        }
+
+        fn precision(&self) -> Precision {
+            Precision::F32
+        }
+
+        fn kernel(&self) -> Option<KernelKind> {
+            None
         }
 
         fn validate(&self, _: &BatchItem, mut t: ItemTensors) -> Result<f32, WorkerError> {

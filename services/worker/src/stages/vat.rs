@@ -35,6 +35,8 @@ use vla_mesh_protocol::{BatchItem, Stage as StageKind, WireTensor};
 use vla_runtime::models::vat::{self, LoadOptions, TaskTable, VatConfig, VatInput, VatModel};
 use vla_runtime::RuntimeError;
 
+use vla_runtime::precision::{KernelKind, Precision};
+
 use super::{compute_error, expect_rank, finite_f32, invalid, output_f32, ItemTensors, Stage};
 use crate::{WorkerConfig, WorkerError};
 
@@ -56,7 +58,8 @@ impl Stage for Vat {
     type Input = VatItem;
 
     fn load(config: &WorkerConfig) -> Result<Self, WorkerError> {
-        let model = VatModel::load_with(&config.model_dir, LoadOptions { fold_film: true })
+        let options = LoadOptions { fold_film: true };
+        let model = VatModel::load_with_precision(&config.model_dir, options, config.precision)
             .map_err(|source| WorkerError::Load {
                 stage: config.stage,
                 dir: config.model_dir.clone(),
@@ -86,6 +89,14 @@ impl Stage for Vat {
             c.depth_run,
             c.depth_built
         )
+    }
+
+    fn precision(&self) -> Precision {
+        self.model.precision()
+    }
+
+    fn kernel(&self) -> Option<KernelKind> {
+        self.model.kernel()
     }
 
     fn weights_file(config: &WorkerConfig) -> std::path::PathBuf {

@@ -14,6 +14,8 @@ use vla_runtime::models::foundry_vla::{
     FoundryVlaConfig, ImageBatch, VisionEncoder, BACKBONE_PREFIX,
 };
 
+use vla_runtime::precision::{KernelKind, Precision};
+
 use super::{compute_error, expect_rank, finite_f32, load_foundry, output_f32, ItemTensors, Stage};
 use crate::{WorkerConfig, WorkerError};
 
@@ -54,6 +56,14 @@ impl Stage for Vision {
             c.vit.tokens_per_image(),
             c.llm.dim
         )
+    }
+
+    fn precision(&self) -> Precision {
+        self.encoder.precision()
+    }
+
+    fn kernel(&self) -> Option<KernelKind> {
+        self.encoder.kernel()
     }
 
     fn validate(&self, _: &BatchItem, mut t: ItemTensors) -> Result<VisionInput, WorkerError> {

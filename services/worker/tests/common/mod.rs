@@ -112,6 +112,16 @@ impl Running {
 /// Starts `config` on `server` and returns once `client` sees its liveliness token, so the
 /// worker is queryable from the client.
 pub async fn spawn_worker(server: &Session, client: &Session, config: WorkerConfig) -> Running {
+    spawn_worker_with(server, client, config, None).await
+}
+
+/// [`spawn_worker`], recording into `metrics` when given.
+pub async fn spawn_worker_with(
+    server: &Session,
+    client: &Session,
+    config: WorkerConfig,
+    metrics: Option<vla_worker::WorkerMetrics>,
+) -> Running {
     let token = config.token().expect("token");
     let key = token.key().expect("token key");
     let watch = within(
@@ -121,9 +131,18 @@ pub async fn spawn_worker(server: &Session, client: &Session, config: WorkerConf
     .await
     .expect("liveliness subscriber");
     let (stop, stopped) = oneshot::channel::<()>();
-    let task = tokio::spawn(vla_worker::run(server.clone(), config, async move {
+    let shutdown = async move {
         let _ = stopped.await;
-    }));
+    };
+    let task = match metrics {
+        Some(metrics) => tokio::spawn(vla_worker::run_with_metrics(
+            server.clone(),
+            config,
+            metrics,
+            shutdown,
+        )),
+        None => tokio::spawn(vla_worker::run(server.clone(), config, shutdown)),
+    };
     loop {
         let sample = within("the worker's liveliness token", watch.recv_async())
             .await

@@ -1,0 +1,295 @@
+//! The worker's metric catalog and its handles, and the worker's readiness.
+//!
+//! Implements the worker half of notes/metrics-contract.md (DESIGN.md §4). In: events from the
+//! serving path (a query refused in Zenoh's callback, a batch started, answered or panicked,
+//! the stage loaded with its precision and GEMM kernel, shutdown begun). Out: a
+//! [`prometheus::Registry`] for a [`vla_telemetry::Exporter`], and a [`Readiness`] for
+//! `/readyz` that turns true once the stage is loaded and discoverable and false when shutdown
+//! begins.
+//!
+//! A worker serves one (model, stage), so every series is resolved once at registration and
+//! recording is one atomic operation. [`WorkerMetrics`] is built before the stage loads, so a
+//! metrics listener can answer `/readyz` 503 while a large checkpoint is still being read.
+
+use std::sync::Arc;
+
+use prometheus::{Histogram, IntCounter, IntGauge, IntGaugeVec, Registry};
+use tokio::sync::watch;
+use vla_mesh_protocol::ErrorCode;
+use vla_runtime::precision::{KernelKind, Precision};
+use vla_telemetry::{counter_vec, gauge, gauge_vec, histogram_vec, Readiness, TIME_BUCKETS};
+
+use crate::{WorkerConfig, WorkerError};
+
+/// `vla_worker_batch_compute_seconds{model, stage}`: compute time of one batch in the worker.
+pub const BATCH_COMPUTE_SECONDS: &str = "vla_worker_batch_compute_seconds";
+/// `vla_worker_batches_total{model, stage, outcome}`: batches answered, `ok` or an error code.
+pub const BATCHES_TOTAL: &str = "vla_worker_batches_total";
+/// `vla_worker_items_total{model, stage}`: items of the batches processed (per-item errors
+/// included; they are also in [`ITEM_ERRORS_TOTAL`]).
+pub const ITEMS_TOTAL: &str = "vla_worker_items_total";
+/// `vla_worker_item_errors_total{model, stage, reason}`: items of processed batches answered
+/// with their own error (beyond the contract).
+pub const ITEM_ERRORS_TOTAL: &str = "vla_worker_item_errors_total";
+/// `vla_worker_inflight_batches{model, stage}`: batches being computed now.
+pub const INFLIGHT_BATCHES: &str = "vla_worker_inflight_batches";
+/// `vla_worker_kernel_info{stage, precision, kernel}` = 1: the arithmetic the stage runs in.
+pub const KERNEL_INFO: &str = "vla_worker_kernel_info";
+/// `vla_worker_ready`: 1 once the model is loaded and the worker discoverable.
+pub const READY: &str = "vla_worker_ready";
+
+/// The `kernel` label of the f32 path, whose products run on faer.
+pub const F32_KERNEL: &str = "faer_f32";
+
+/// The `kernel` label (and `WorkerInfo.kernel`) for a stage loaded in `precision` whose bf16
+/// layers use `kernel`.
+pub fn kernel_label(precision: Precision, kernel: Option<KernelKind>) -> &'static str {
+    match (precision, kernel) {
+        (Precision::F32, _) => F32_KERNEL,
+        (Precision::Bf16, Some(kind)) => kind.as_str(),
+        (Precision::Bf16, None) => "unknown",
+    }
+}
+
+/// The handles of one worker; cheap to clone (all clones record into the same series).
+#[derive(Clone, Debug)]
+pub struct WorkerMetrics {
+    inner: Arc<Inner>,
+}
+
+#[derive(Debug)]
+struct Inner {
+    registry: Registry,
+    stage: &'static str,
+    compute: Histogram,
+    /// `ok`, then one per [`ErrorCode::ALL`].
+    batches: Vec<IntCounter>,
+    items: IntCounter,
+    /// One per [`ErrorCode::ALL`].
+    item_errors: Vec<IntCounter>,
+    inflight: IntGauge,
+    kernel_info: IntGaugeVec,
+    ready: IntGauge,
+    ready_tx: watch::Sender<bool>,
+}
+
+fn code_index(code: ErrorCode) -> usize {
+    ErrorCode::ALL.iter().position(|c| *c == code).unwrap_or(0)
+}
+
+fn register_err(err: vla_telemetry::TelemetryError) -> WorkerError {
+    WorkerError::Internal(format!("registering the worker's metrics: {err}"))
+}
+
+impl WorkerMetrics {
+    /// Registers the catalog for `config`'s (model, stage) in `registry`, not ready yet.
+    pub fn register(registry: &Registry, config: &WorkerConfig) -> Result<Self, WorkerError> {
+        let (model, stage) = (config.model_id.as_str(), config.stage.as_str());
+        let l = [model, stage];
+        let compute = histogram_vec(
+            registry,
+            BATCH_COMPUTE_SECONDS,
+            "Compute time of one batch inside the worker (validation included).",
+            &["model", "stage"],
+            &TIME_BUCKETS,
+        )
+        .map_err(register_err)?;
+        let batches = counter_vec(
+            registry,
+            BATCHES_TOTAL,
+            "Batches answered, by outcome (ok or the batch's error code).",
+            &["model", "stage", "outcome"],
+        )
+        .map_err(register_err)?;
+        let items = counter_vec(
+            registry,
+            ITEMS_TOTAL,
+            "Items of the batches processed.",
+            &["model", "stage"],
+        )
+        .map_err(register_err)?;
+        let item_errors = counter_vec(
+            registry,
+            ITEM_ERRORS_TOTAL,
+            "Items of processed batches answered with their own error, by its code.",
+            &["model", "stage", "reason"],
+        )
+        .map_err(register_err)?;
+        let inflight = gauge_vec(
+            registry,
+            INFLIGHT_BATCHES,
+            "Batches being computed now.",
+            &["model", "stage"],
+        )
+        .map_err(register_err)?;
+        let kernel_info = gauge_vec(
+            registry,
+            KERNEL_INFO,
+            "1 for the precision and GEMM kernel the stage computes with.",
+            &["stage", "precision", "kernel"],
+        )
+        .map_err(register_err)?;
+        let ready = gauge(registry, READY, "1 once the model is loaded (as /readyz).")
+            .map_err(register_err)?;
+        let outcomes = std::iter::once("ok").chain(ErrorCode::ALL.iter().map(|c| c.as_str()));
+        Ok(WorkerMetrics {
+            inner: Arc::new(Inner {
+                registry: registry.clone(),
+                stage: config.stage.as_str(),
+                compute: compute.with_label_values(&l),
+                batches: outcomes
+                    .map(|o| batches.with_label_values(&[model, stage, o]))
+                    .collect(),
+                items: items.with_label_values(&l),
+                item_errors: ErrorCode::ALL
+                    .iter()
+                    .map(|c| item_errors.with_label_values(&[model, stage, c.as_str()]))
+                    .collect(),
+                inflight: inflight.with_label_values(&l),
+                kernel_info,
+                ready,
+                ready_tx: watch::Sender::new(false),
+            }),
+        })
+    }
+
+    /// The registry the handles live in.
+    pub fn registry(&self) -> &Registry {
+        &self.inner.registry
+    }
+
+    /// Ready once the stage is loaded and discoverable, until shutdown begins (`/readyz`).
+    pub fn readiness(&self) -> Readiness {
+        Readiness::from_watch(self.inner.ready_tx.subscribe())
+    }
+
+    /// Whether the worker is ready now.
+    pub fn is_ready(&self) -> bool {
+        *self.inner.ready_tx.borrow()
+    }
+
+    /// Resolves once readiness equals `ready`; callers bound it with a timeout.
+    pub async fn wait_for_readiness(&self, ready: bool) {
+        let mut rx = self.inner.ready_tx.subscribe();
+        let _ = rx.wait_for(|r| *r == ready).await;
+    }
+
+    /// The stage is loaded in `precision` with GEMM kernel `kernel` and is being served.
+    pub(crate) fn serving(&self, precision: Precision, kernel: &str) {
+        self.inner
+            .kernel_info
+            .with_label_values(&[self.inner.stage, precision.as_str(), kernel])
+            .set(1);
+        self.set_ready(true);
+    }
+
+    /// Shutdown began: not ready any more.
+    pub(crate) fn stopping(&self) {
+        self.set_ready(false);
+    }
+
+    fn set_ready(&self, ready: bool) {
+        self.inner.ready.set(i64::from(ready));
+        self.inner.ready_tx.send_replace(ready);
+    }
+
+    /// A batch starts computing; the guard marks its end.
+    pub(crate) fn computing(&self) -> InflightGuard {
+        self.inner.inflight.inc();
+        InflightGuard(self.inner.inflight.clone())
+    }
+
+    /// A batch answered without being processed (refused in the callback, undecodable, failed
+    /// as a whole, or panicked), with `code`.
+    pub(crate) fn batch_refused(&self, code: ErrorCode) {
+        if let Some(c) = self.inner.batches.get(1 + code_index(code)) {
+            c.inc();
+        }
+    }
+
+    /// A batch went through compute in `seconds`; `item_errors` are the codes of the items
+    /// that failed alone, `whole` the batch-level error if the batch failed as a whole.
+    pub(crate) fn batch_computed(
+        &self,
+        seconds: f64,
+        items: usize,
+        whole: Option<ErrorCode>,
+        item_errors: impl IntoIterator<Item = ErrorCode>,
+    ) {
+        self.inner.compute.observe(seconds);
+        if let Some(code) = whole {
+            self.batch_refused(code);
+            return;
+        }
+        if let Some(ok) = self.inner.batches.first() {
+            ok.inc();
+        }
+        self.inner.items.inc_by(items as u64);
+        for code in item_errors {
+            if let Some(c) = self.inner.item_errors.get(code_index(code)) {
+                c.inc();
+            }
+        }
+    }
+}
+
+/// Decrements the in-flight gauge when dropped, whatever path the batch took.
+pub(crate) struct InflightGuard(IntGauge);
+
+impl Drop for InflightGuard {
+    fn drop(&mut self) {
+        self.0.dec();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vla_mesh_protocol::Stage;
+
+    #[test]
+    fn labels_name_the_f32_path_and_the_bf16_kernel() {
+        assert_eq!(kernel_label(Precision::F32, None), "faer_f32");
+        assert_eq!(
+            kernel_label(Precision::Bf16, Some(KernelKind::Portable)),
+            "portable"
+        );
+        assert_eq!(
+            kernel_label(Precision::Bf16, Some(KernelKind::Avx512Bf16)),
+            "avx512_bf16"
+        );
+    }
+
+    #[test]
+    fn batches_count_by_outcome_and_readiness_follows_serving_and_stopping() {
+        let registry = Registry::new();
+        let config = WorkerConfig::new(Stage::Flow, "/m/tiny");
+        let m = WorkerMetrics::register(&registry, &config).unwrap();
+        assert!(!m.is_ready() && !m.readiness().is_ready());
+        m.serving(Precision::F32, F32_KERNEL);
+        assert!(m.readiness().is_ready());
+        {
+            let _g = m.computing();
+            assert_eq!(m.inner.inflight.get(), 1);
+        }
+        assert_eq!(m.inner.inflight.get(), 0);
+        m.batch_computed(0.01, 3, None, [ErrorCode::InvalidRequest]);
+        m.batch_computed(0.02, 2, Some(ErrorCode::DeadlineExceeded), []);
+        m.batch_refused(ErrorCode::Overloaded);
+        assert_eq!(m.inner.compute.get_sample_count(), 2);
+        assert_eq!(m.inner.items.get(), 3);
+        assert_eq!(m.inner.batches[0].get(), 1);
+        let idx = |c| 1 + code_index(c);
+        assert_eq!(m.inner.batches[idx(ErrorCode::DeadlineExceeded)].get(), 1);
+        assert_eq!(m.inner.batches[idx(ErrorCode::Overloaded)].get(), 1);
+        assert_eq!(
+            m.inner.item_errors[code_index(ErrorCode::InvalidRequest)].get(),
+            1
+        );
+        m.stopping();
+        assert!(!m.is_ready());
+        assert_eq!(m.inner.ready.get(), 0);
+        // A second worker's catalog cannot share the registry: its names are taken.
+        assert!(WorkerMetrics::register(&registry, &config).is_err());
+    }
+}
