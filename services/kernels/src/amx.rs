@@ -263,6 +263,10 @@ impl AccumBlock {
     ///
     /// # Safety
     /// `out` valid for `rows` rows of `n` floats; the accumulator holds `row_tiles × strips` tiles.
+    /// AVX-512F must be available (AMX detection requires AVX-512 BF16): the 64-byte row copies
+    /// then compile to one ZMM load and store each instead of four SSE pairs, which showed as a
+    /// tenth of a bf16 replan's kernel time.
+    #[target_feature(enable = "avx512f")]
     unsafe fn load_from(&self, out: *const f32, n: usize, rows: usize, s0: usize) {
         for r in 0..rows {
             for j in 0..self.strips {
@@ -287,6 +291,7 @@ impl AccumBlock {
     ///
     /// # Safety
     /// As [`AccumBlock::load_from`], with `out` writable.
+    #[target_feature(enable = "avx512f")]
     unsafe fn store_to(&self, out: *mut f32, n: usize, rows: usize, s0: usize) {
         for r in 0..rows {
             for j in 0..self.strips {

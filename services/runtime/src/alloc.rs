@@ -10,7 +10,9 @@
 //! shrinking between layers (a few hundred MB at batch 1).
 //!
 //! Called by every model load ([`WeightFile::weights_with`](crate::weights::WeightFile::weights_with)).
-//! On other C libraries it does nothing.
+//! The other side of the trade: memory a dropped model freed stays with the process until
+//! [`release_free_memory`] hands it back (a process that loads one model for its lifetime, like a
+//! worker, never needs to). On other C libraries both do nothing.
 
 use std::sync::Once;
 
@@ -33,4 +35,14 @@ pub fn keep_freed_buffers() {
             libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
         }
     });
+}
+
+/// Returns the heap's free memory to the kernel (`malloc_trim(0)`), e.g. after dropping a model
+/// before loading another in the same process, so the resident set reflects what is live.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free pages of the allocator's own heaps.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }

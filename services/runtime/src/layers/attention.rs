@@ -11,9 +11,12 @@
 //! layer needs on the serving path.
 //!
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
-//! projection output is read in place. The softmax uses `libm::expf` for the reason given in
-//! [`activation`](super::activation). Each (segment, head) pair runs as one rayon task; the
-//! score matrix of one pair is the only thing materialised.
+//! projection output is read in place. The products run on faer in f32 in both precisions
+//! (bf16 operands here moved the tiny golden sets' bf16 actions past the reference's own
+//! autocast drift for a few percent of a replan). The softmax uses `libm::expf` in f32, for the
+//! reason given in [`activation`](super::activation), and the vectorised one of
+//! [`fastmath`](super::fastmath) for a bf16 model. Each (segment, head) pair runs as one rayon
+//! task; the score matrix of one pair is the only thing materialised.
 
 use rayon::prelude::*;
 

@@ -18,6 +18,7 @@
 use std::sync::Arc;
 
 use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
 use safetensors::Dtype;
 use vla_kernels::{matmul_bf16, PackedWeight};
 
@@ -28,6 +29,9 @@ use crate::{Result, RuntimeError};
 /// Below this many multiply-adds a product runs on the calling thread: splitting tiny products
 /// over the rayon pool costs more than it saves.
 const PARALLEL_MIN_FLOPS: usize = 1 << 20;
+
+/// Outputs at least this large get their bias added in parallel.
+const BIAS_PARALLEL_MIN: usize = 1 << 16;
 
 /// `out[m×n] (+)= a[m×k] · b[n×k]ᵀ`, all row-major.
 ///
@@ -260,10 +264,18 @@ impl Linear {
             }
         }
         if let Some(bias) = &self.bias {
-            for row in out.chunks_exact_mut(self.out_features) {
+            let add = |row: &mut [f32]| {
                 for (y, b) in row.iter_mut().zip(bias) {
                     *y += b;
                 }
+            };
+            // One add per element, independent of the others: splitting rows over the pool
+            // changes no result. Large outputs (the ViT's 2048 × 3072) took 5% of a bf16 vision
+            // pass on one thread.
+            if out.len() >= BIAS_PARALLEL_MIN {
+                out.par_chunks_exact_mut(self.out_features).for_each(add);
+            } else {
+                out.chunks_exact_mut(self.out_features).for_each(add);
             }
         }
     }

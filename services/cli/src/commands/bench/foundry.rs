@@ -151,6 +151,8 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
 
     let mut results: Vec<Measured> = Vec::new();
     for &precision in &args.precision {
+        // The previous precision's model is dropped: hand its memory back before measuring.
+        vla_runtime::alloc::release_free_memory();
         let reset = reset_peak_rss();
         let start = Instant::now();
         let file = WeightFile::open(&weights_path(&args.model))?;

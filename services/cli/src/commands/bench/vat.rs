@@ -110,6 +110,8 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
     let mut rows = Vec::new();
     let mut rss = Vec::new();
     for &precision in &args.precision {
+        // The previous precision's model is dropped: hand its memory back before measuring.
+        vla_runtime::alloc::release_free_memory();
         let reset = reset_peak_rss();
         let before = rss_bytes();
         let start = Instant::now();
