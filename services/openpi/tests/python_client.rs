@@ -19,7 +19,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use probe::{Server, ACTION_DIM, HORIZON};
-use raw_ws::{RawWs, Reply};
+use raw_ws::{msgpack, RawWs, Reply};
 use serde_json::json;
 use vla_openpi::{encode, ServerConfig, Value};
 
@@ -33,21 +33,43 @@ fn spam_malformed(addr: std::net::SocketAddr, stop: Arc<AtomicBool>) -> usize {
         matches!(ws.recv().unwrap(), Reply::Binary(_)),
         "metadata first"
     );
-    let frames: Vec<(u8, Vec<u8>)> = vec![
-        (raw_ws::BINARY, b"\xde\xff\xffnot msgpack".to_vec()),
-        (raw_ws::TEXT, b"{\"observation/image\": []}".to_vec()),
+    // Each frame with a phrase its error must contain.
+    let frames: Vec<(u8, Vec<u8>, &str)> = vec![
+        (
+            raw_ws::BINARY,
+            b"\xde\xff\xffnot msgpack".to_vec(),
+            "truncated",
+        ),
+        (
+            raw_ws::TEXT,
+            b"{\"observation/image\": []}".to_vec(),
+            "text frames",
+        ),
         (
             raw_ws::BINARY,
             encode(&Value::map([("observation/image", Value::from("a.png"))])).unwrap(),
+            "expected a uint8 image",
         ),
-        (raw_ws::BINARY, Vec::new()),
+        (raw_ws::BINARY, Vec::new(), "truncated"),
+        // A float image, hand-packed as msgpack_numpy would: decodes, then fails the mapping.
+        (
+            raw_ws::BINARY,
+            msgpack::dict(&[(
+                "observation/image",
+                msgpack::ndarray("<f4", &[1, 1, 3], &[0; 12]),
+            )]),
+            "dtype <f4",
+        ),
     ];
     let mut errors = 0;
     while !stop.load(Ordering::Relaxed) || errors < frames.len() {
-        let (op, payload) = &frames[errors % frames.len()];
+        let (op, payload, needle) = &frames[errors % frames.len()];
         ws.send(*op, payload).unwrap();
         match ws.recv().unwrap() {
-            Reply::Text(t) => assert!(t.starts_with("invalid_request: "), "{t}"),
+            Reply::Text(t) => {
+                assert!(t.starts_with("invalid_request: "), "{t}");
+                assert!(t.contains(needle), "{needle}: {t}");
+            }
             other => panic!("malformed frame answered with {other:?}"),
         }
         errors += 1;
@@ -94,7 +116,7 @@ async fn the_openpi_client_streams_observations_while_a_raw_client_sends_garbage
     .unwrap();
     stop.store(true, Ordering::Relaxed);
     let errors = spammer.join().expect("raw client");
-    assert!(errors >= 4, "the raw client got {errors} error replies");
+    assert!(errors >= 5, "the raw client got {errors} error replies");
 
     assert_eq!(
         lines[0]["metadata"],

@@ -129,3 +129,76 @@ impl RawWs {
         }
     }
 }
+
+/// Just enough msgpack to hand-build observation frames (std only, for the root test, which
+/// does not link this crate's codec). Each function returns one encoded value or header.
+pub mod msgpack {
+    /// A map header for `n` entries.
+    pub fn map(n: usize) -> Vec<u8> {
+        match n {
+            0..=15 => vec![0x80 | n as u8],
+            _ => [vec![0xde], (n as u16).to_be_bytes().to_vec()].concat(),
+        }
+    }
+
+    /// An array header for `n` items.
+    pub fn array(n: usize) -> Vec<u8> {
+        match n {
+            0..=15 => vec![0x90 | n as u8],
+            _ => [vec![0xdc], (n as u16).to_be_bytes().to_vec()].concat(),
+        }
+    }
+
+    /// A str.
+    pub fn str(s: &str) -> Vec<u8> {
+        let n = s.len();
+        let head = match n {
+            0..=31 => vec![0xa0 | n as u8],
+            32..=255 => vec![0xd9, n as u8],
+            _ => [vec![0xda], (n as u16).to_be_bytes().to_vec()].concat(),
+        };
+        [head, s.as_bytes().to_vec()].concat()
+    }
+
+    /// A bin (bytes), with a 32-bit length.
+    pub fn bin(b: &[u8]) -> Vec<u8> {
+        [
+            vec![0xc6],
+            (b.len() as u32).to_be_bytes().to_vec(),
+            b.to_vec(),
+        ]
+        .concat()
+    }
+
+    /// A non-negative integer (uint 32).
+    pub fn uint(u: u32) -> Vec<u8> {
+        [vec![0xce], u.to_be_bytes().to_vec()].concat()
+    }
+
+    /// A numpy array the way `msgpack_numpy` packs it (bin marker keys).
+    pub fn ndarray(dtype: &str, shape: &[u32], data: &[u8]) -> Vec<u8> {
+        let mut out = map(4);
+        out.extend(bin(b"__ndarray__"));
+        out.push(0xc3);
+        out.extend(bin(b"data"));
+        out.extend(bin(data));
+        out.extend(bin(b"dtype"));
+        out.extend(str(dtype));
+        out.extend(bin(b"shape"));
+        out.extend(array(shape.len()));
+        for &d in shape {
+            out.extend(uint(d));
+        }
+        out
+    }
+
+    /// A dict of str keys to already-encoded values.
+    pub fn dict(entries: &[(&str, Vec<u8>)]) -> Vec<u8> {
+        let mut out = map(entries.len());
+        for (k, v) in entries {
+            out.extend(str(k));
+            out.extend_from_slice(v);
+        }
+        out
+    }
+}
