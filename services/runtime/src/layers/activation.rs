@@ -47,8 +47,14 @@ pub fn silu(x: f32) -> f32 {
 /// `silu(gate) ⊙ value`, gate = first half of each row.
 pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
     let mut out = vec![0.0; fused.len() / 2];
+    swiglu_into(fused, hidden, &mut out);
+    out
+}
+
+/// Like [`swiglu`], writing into `out` (`[rows, hidden]`).
+pub fn swiglu_into(fused: &[f32], hidden: usize, out: &mut [f32]) {
     if hidden == 0 {
-        return out;
+        return;
     }
     out.par_chunks_mut(hidden)
         .zip(fused.par_chunks_exact(2 * hidden))
@@ -58,7 +64,6 @@ pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
                 *o = silu(g) * v;
             }
         });
-    out
 }
 
 #[cfg(test)]

@@ -187,8 +187,14 @@ pub fn gelu_erf(x: &mut [f32]) {
 /// SwiGLU on a fused `[rows, 2·hidden]` matrix (gate first): `[rows, hidden]`.
 pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
     let mut out = vec![0.0; fused.len() / 2];
+    swiglu_into(fused, hidden, &mut out);
+    out
+}
+
+/// Like [`swiglu`], writing into `out` (`[rows, hidden]`).
+pub fn swiglu_into(fused: &[f32], hidden: usize, out: &mut [f32]) {
     if hidden == 0 {
-        return out;
+        return;
     }
     out.par_chunks_mut(hidden)
         .zip(fused.par_chunks_exact(2 * hidden))
@@ -196,7 +202,6 @@ pub fn swiglu(fused: &[f32], hidden: usize) -> Vec<f32> {
             let (gate, value) = row.split_at(hidden);
             swiglu_row(out_row, gate, value);
         });
-    out
 }
 
 /// Softmax of `scale · row[..visible]`; the masked tail becomes exactly zero.

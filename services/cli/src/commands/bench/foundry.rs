@@ -372,8 +372,15 @@ fn print_table(
     }
     header += &format!(" {:>9}", "peak MiB");
     println!("{header}");
+    // With one stage the end-to-end row would repeat it.
+    let rows_per_batch = if args.stages.len() > 1 { 4 } else { 3 };
     for &b in &args.batch {
-        for (si, stage) in STAGES.iter().chain(["total"].iter()).enumerate() {
+        for (si, stage) in STAGES
+            .iter()
+            .chain(["total"].iter())
+            .enumerate()
+            .take(rows_per_batch)
+        {
             for r in results.iter().filter(|r| r.batch == b) {
                 let secs = match r.stages.get(si) {
                     Some(t) => match t {

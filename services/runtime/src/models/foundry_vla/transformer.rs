@@ -143,17 +143,25 @@ impl Transformer {
         let positions: Vec<usize> = seq_lens.iter().flat_map(|&len| 0..len).collect();
         let full: Vec<Segment> = segments(seq_lens, None);
         let n_layers = self.layers.len();
+        let mut scratch = Scratch::default();
         for (i, block) in self.layers.iter().enumerate() {
             let last = i + 1 == n_layers;
             match taps.tail {
                 Some(n) if last => {
                     let tail_segments = segments(seq_lens, Some(n));
-                    let y = self.block_forward(block, &x, &positions, &full, &tail_segments);
+                    let y = self.block_forward(
+                        block,
+                        &x,
+                        &positions,
+                        &full,
+                        &tail_segments,
+                        &mut scratch,
+                    );
                     out.layers.push(y);
                     return out;
                 }
                 _ => {
-                    x = self.block_forward(block, &x, &positions, &full, &full);
+                    x = self.block_forward(block, &x, &positions, &full, &full, &mut scratch);
                 }
             }
             if i >= taps.first_layer {
@@ -166,7 +174,8 @@ impl Transformer {
         out
     }
 
-    /// One block; queries (and the rows returned) are those of `q_segments`.
+    /// One block; queries (and the rows returned) are those of `q_segments`. Intermediates
+    /// live in `scratch`, reused from layer to layer (see [`Scratch`]).
     fn block_forward(
         &self,
         block: &Block,
@@ -174,19 +183,21 @@ impl Transformer {
         positions: &[usize],
         full: &[Segment],
         q_segments: &[Segment],
+        scratch: &mut Scratch,
     ) -> Vec<f32> {
         let d = self.cfg.dim;
         let rows = positions.len();
-        let h = block.attention_norm.forward(x);
-        let mut qkv = block.in_proj.forward(&h, rows);
+        let h = Scratch::sized(&mut scratch.normed, rows * d);
+        block.attention_norm.forward_into(x, h);
+        let qkv = Scratch::sized(&mut scratch.qkv, rows * 3 * d);
         block
-            .rope
-            .apply(&mut qkv, 3 * d, 0, self.cfg.heads, positions);
-        block
-            .rope
-            .apply(&mut qkv, 3 * d, d, self.cfg.heads, positions);
+            .in_proj
+            .forward_into(&scratch.normed[..rows * d], rows, qkv);
+        block.rope.apply(qkv, 3 * d, 0, self.cfg.heads, positions);
+        block.rope.apply(qkv, 3 * d, d, self.cfg.heads, positions);
+        let qkv = &scratch.qkv[..rows * 3 * d];
         let view = |offset| RowView {
-            data: &qkv,
+            data: qkv,
             stride: 3 * d,
             offset,
         };
@@ -217,6 +228,7 @@ impl Transformer {
         );
         let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
         let mut y = block.out_proj.forward(&attn, q_rows);
+        drop(attn);
         // Residual: the query rows of x, in segment order.
         let mut r = 0;
         for s in &segs {
@@ -227,18 +239,54 @@ impl Transformer {
                 r += 1;
             }
         }
-        let h2 = block.ffn_norm.forward(&y);
-        let fused = block.w12.forward(&h2, q_rows);
-        let gated = match block.w12.precision() {
-            Precision::F32 => activation::swiglu(&fused, self.cfg.ffn_dim),
-            Precision::Bf16 => fastmath::swiglu(&fused, self.cfg.ffn_dim),
-        };
-        drop(fused);
-        let mlp = block.w3.forward(&gated, q_rows);
-        for (a, b) in y.iter_mut().zip(&mlp) {
+        let (f, n) = (self.cfg.ffn_dim, q_rows * d);
+        block
+            .ffn_norm
+            .forward_into(&y, Scratch::sized(&mut scratch.normed, n));
+        block.w12.forward_into(
+            &scratch.normed[..n],
+            q_rows,
+            Scratch::sized(&mut scratch.fused, q_rows * 2 * f),
+        );
+        let (fused, gated) = (
+            &scratch.fused[..q_rows * 2 * f],
+            Scratch::sized(&mut scratch.gated, q_rows * f),
+        );
+        match block.w12.precision() {
+            Precision::F32 => activation::swiglu_into(fused, f, gated),
+            Precision::Bf16 => fastmath::swiglu_into(fused, f, gated),
+        }
+        let mlp = Scratch::sized(&mut scratch.mlp, n);
+        block
+            .w3
+            .forward_into(&scratch.gated[..q_rows * f], q_rows, mlp);
+        for (a, b) in y.iter_mut().zip(mlp.iter()) {
             *a += b;
         }
         y
+    }
+}
+
+/// A forward pass's intermediates, kept from one layer to the next: every layer of a stack has
+/// the same shapes, so after the first one nothing is allocated or zero-filled again (at
+/// 560 rows the fused MLP alone is 25 MB, which glibc would otherwise clear on every layer).
+#[derive(Default)]
+struct Scratch {
+    normed: Vec<f32>,
+    qkv: Vec<f32>,
+    fused: Vec<f32>,
+    gated: Vec<f32>,
+    mlp: Vec<f32>,
+}
+
+impl Scratch {
+    /// The first `len` values of `buf`, growing it (zero-filled) when shorter. Every caller
+    /// overwrites all `len` values before reading them.
+    fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+        if buf.len() < len {
+            buf.resize(len, 0.0);
+        }
+        &mut buf[..len]
     }
 }
 

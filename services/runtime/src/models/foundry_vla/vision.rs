@@ -51,12 +51,25 @@ impl VitBlock {
         })
     }
 
-    fn forward(&self, x: &mut [f32], segments: &[Segment], cfg: &VitConfig) {
+    /// One block in place; `scratch` holds the intermediates across blocks (same shapes in
+    /// every block, so only the first one allocates).
+    fn forward(
+        &self,
+        x: &mut [f32],
+        segments: &[Segment],
+        cfg: &VitConfig,
+        scratch: &mut VitScratch,
+    ) {
         let d = cfg.dim;
         let rows = x.len() / d;
-        let qkv = self.qkv.forward(&self.ln1.forward(x), rows);
+        let normed = sized(&mut scratch.normed, rows * d);
+        self.ln1.forward_into(x, normed);
+        let qkv = sized(&mut scratch.qkv, rows * 3 * d);
+        self.qkv
+            .forward_into(&scratch.normed[..rows * d], rows, qkv);
+        let qkv = &scratch.qkv[..rows * 3 * d];
         let view = |offset| RowView {
-            data: &qkv,
+            data: qkv,
             stride: 3 * d,
             offset,
         };
@@ -70,18 +83,46 @@ impl VitBlock {
             AttentionMask::Bidirectional,
             self.qkv.precision(),
         );
-        for (a, b) in x.iter_mut().zip(self.out_proj.forward(&attn, rows)) {
+        let projected = sized(&mut scratch.out, rows * d);
+        self.out_proj.forward_into(&attn, rows, projected);
+        drop(attn);
+        for (a, b) in x.iter_mut().zip(projected.iter()) {
             *a += b;
         }
-        let mut hidden = self.fc1.forward(&self.ln2.forward(x), rows);
+        self.ln2
+            .forward_into(x, sized(&mut scratch.normed, rows * d));
+        let hidden = sized(&mut scratch.hidden, rows * cfg.mlp_dim);
+        self.fc1
+            .forward_into(&scratch.normed[..rows * d], rows, hidden);
         match self.fc1.precision() {
-            Precision::F32 => activation::gelu_tanh(&mut hidden),
-            Precision::Bf16 => fastmath::gelu_tanh(&mut hidden),
+            Precision::F32 => activation::gelu_tanh(hidden),
+            Precision::Bf16 => fastmath::gelu_tanh(hidden),
         }
-        for (a, b) in x.iter_mut().zip(self.fc2.forward(&hidden, rows)) {
+        let projected = sized(&mut scratch.out, rows * d);
+        self.fc2
+            .forward_into(&scratch.hidden[..rows * cfg.mlp_dim], rows, projected);
+        for (a, b) in x.iter_mut().zip(projected.iter()) {
             *a += b;
         }
     }
+}
+
+/// The ViT blocks' intermediates, reused from block to block (at 8 images the fused qkv and
+/// the MLP hidden layer are 19 and 25 MB, which glibc would otherwise zero-fill every block).
+#[derive(Default)]
+struct VitScratch {
+    normed: Vec<f32>,
+    qkv: Vec<f32>,
+    hidden: Vec<f32>,
+    out: Vec<f32>,
+}
+
+/// The first `len` values of `buf`, grown (zero-filled) when shorter; callers overwrite them all.
+fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+    &mut buf[..len]
 }
 
 /// Images of one request (or one golden sample): `[n, 3, height, width]`.
@@ -230,8 +271,9 @@ impl VisionEncoder {
                 k_len: patches,
             })
             .collect();
+        let mut scratch = VitScratch::default();
         for block in &self.blocks {
-            block.forward(&mut x, &segments, cfg);
+            block.forward(&mut x, &segments, cfg, &mut scratch);
             record(&mut trace, |t| {
                 t.push("vit_block_outputs", &[n, patches, d], &x)
             });
