@@ -5,10 +5,15 @@
 //! processes with nothing to connect to connect there. Multicast scouting is always off, also
 //! when a config file turns it on: a mesh is built from explicit endpoints (workers' hosts run
 //! zenohd routers; robots connect as clients).
+//!
+//! [`MetricsArgs`] is the `--metrics-listen` flag of the same processes: off unless given, and
+//! a bare port binds 127.0.0.1 only.
 
+use std::net::{SocketAddr, ToSocketAddrs};
 use std::path::PathBuf;
 
 use anyhow::{anyhow, Context, Result};
+use vla_telemetry::{Exporter, MetricsServer};
 
 /// Where the router listens when nothing else is said, and where others connect by default.
 pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
@@ -135,4 +140,40 @@ fn concrete(endpoint: &str) -> Result<String> {
         .with_context(|| format!("finding a free port on {host}"))?;
     let port = probe.local_addr()?.port();
     Ok(format!("tcp/{host}:{port}"))
+}
+
+/// The metrics listener flag shared by every long-running subcommand.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct MetricsArgs {
+    /// Serve Prometheus metrics (/metrics), /healthz and /readyz over HTTP on HOST:PORT, e.g.
+    /// 127.0.0.1:9464; port 0 picks a free port, a bare PORT means 127.0.0.1:PORT. Off when not
+    /// given.
+    #[arg(long, value_name = "HOST:PORT", value_parser = parse_listen)]
+    pub metrics_listen: Option<SocketAddr>,
+}
+
+impl MetricsArgs {
+    /// Serves `exporter` when a listener was asked for, printing its URL; `None` otherwise.
+    pub async fn serve(&self, exporter: Exporter) -> Result<Option<MetricsServer>> {
+        let Some(addr) = self.metrics_listen else {
+            return Ok(None);
+        };
+        let server = exporter
+            .serve(addr)
+            .await
+            .with_context(|| format!("--metrics-listen {addr}"))?;
+        println!("metrics listening on {}", server.url());
+        Ok(Some(server))
+    }
+}
+
+/// `HOST:PORT` (a name is resolved, its first address used) or a bare `PORT` on 127.0.0.1.
+pub fn parse_listen(text: &str) -> Result<SocketAddr, String> {
+    if let Ok(port) = text.parse::<u16>() {
+        return Ok(SocketAddr::from(([127, 0, 0, 1], port)));
+    }
+    text.to_socket_addrs()
+        .map_err(|e| format!("`{text}` is not HOST:PORT: {e}"))?
+        .next()
+        .ok_or_else(|| format!("`{text}` resolves to no address"))
 }

@@ -7,6 +7,12 @@
 //!    in process (the stage that gains most from batching across robots).
 //! 3. Router saturation: many robots sending back to back; replies per second, and as a ratio
 //!    to the in-process pipeline's sequential rate.
+//!
+//! With `--metrics-overhead` it measures only what recording metrics costs the router: replies
+//! per second through a saturated router with null workers, recording off against on, in
+//! alternating rounds of one run ([`throughput`]).
+
+mod throughput;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -17,7 +23,7 @@ use vla_mesh_protocol::InferOutcome;
 use vla_runtime::models::foundry_vla::{FlowInput, FoundryVla};
 use vla_runtime::noise::gaussian_noise;
 
-use super::up::{embedded_model, folder_id, EmbeddedMesh};
+use super::up::{embedded_model, folder_id, EmbeddedMesh, MeshSettings};
 use crate::fleet::{robot_request, sample_inputs};
 use crate::mesh_args::MeshArgs;
 
@@ -42,6 +48,13 @@ pub struct Args {
     /// Router queue delay in milliseconds during the overhead run (0 adds no wait).
     #[arg(long, default_value_t = 0)]
     max_queue_delay_ms: u64,
+    /// Measure only the router's throughput with metrics recording off vs on (null workers,
+    /// `--robots` clients back to back, `--duration` seconds per round) and print the ratio.
+    #[arg(long)]
+    metrics_overhead: bool,
+    /// Rounds per side of `--metrics-overhead` (sides alternate; medians are compared).
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     #[command(flatten)]
     mesh: MeshArgs,
 }
@@ -60,9 +73,24 @@ pub fn run(args: Args) -> Result<ExitCode> {
         Some(dir) => dir.clone(),
         None => embedded_model()?,
     };
+    let id = folder_id(&dir);
+    if args.metrics_overhead {
+        let cfg = vla_runtime::models::foundry_vla::FoundryVlaConfig::from_dir(&dir)
+            .with_context(|| format!("reading {}", dir.display()))?;
+        let plan = throughput::Plan {
+            robots: args.robots.max(1),
+            duration: Duration::from_secs_f64(args.duration.max(0.1)),
+            rounds: args.rounds.max(1),
+            max_batch: args.max_batch,
+            max_queue_delay: Duration::from_millis(args.max_queue_delay_ms),
+        };
+        let report = super::serve::runtime()?
+            .block_on(throughput::run(&dir, &id, &cfg, &args.mesh, &plan))?;
+        report.print(&plan);
+        return Ok(ExitCode::SUCCESS);
+    }
     let model = FoundryVla::load(&dir).with_context(|| format!("loading {}", dir.display()))?;
     let cfg = model.config.clone();
-    let id = folder_id(&dir);
     let requests: Vec<_> = (0..args.requests)
         .map(|i| robot_request(&cfg, &id, i % 16, i as u64, 10_000))
         .collect::<Result<_>>()?;
@@ -106,8 +134,12 @@ pub fn run(args: Args) -> Result<ExitCode> {
     }
 
     let (mesh_lat, saturation) = super::serve::runtime()?.block_on(async {
-        let delay = Duration::from_millis(args.max_queue_delay_ms);
-        let mesh = EmbeddedMesh::start(&dir, &id, &args.mesh, args.max_batch, delay).await?;
+        let settings = MeshSettings {
+            max_batch: args.max_batch,
+            max_queue_delay: Duration::from_millis(args.max_queue_delay_ms),
+            metrics_listen: None,
+        };
+        let mesh = EmbeddedMesh::start(&dir, &id, &args.mesh, &settings).await?;
         let session = mesh.client(&args.mesh).await?;
         // 1b. Through the mesh, one at a time (after one warm-up request).
         let wait = Duration::from_secs(30);

@@ -5,6 +5,12 @@
 //! each may run, on any machines that reach each other through Zenoh. Foundry-VLA runs as the
 //! three stages vision → llm → flow; VAT runs whole in the one `vat` stage, and the same router
 //! serves both families side by side (the family is read from each `--model` folder).
+//!
+//! `--metrics-listen HOST:PORT` on any of them serves that process's metrics, `/healthz` and
+//! `/readyz` over HTTP (notes/metrics-contract.md); a worker's listener starts before its weights
+//! load, so `/readyz` answers 503 until the stage serves. `--precision bf16` runs a worker's
+//! products in bf16 on the GEMM kernel picked for this CPU (logged, and exported as
+//! `vla_worker_kernel_info`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,9 +19,11 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context, Result};
 use vla_mesh_protocol::Stage;
 use vla_router::{RouterConfig, ServedModel};
-use vla_worker::WorkerConfig;
+use vla_runtime::precision::Precision;
+use vla_telemetry::Exporter;
+use vla_worker::{WorkerConfig, WorkerMetrics};
 
-use crate::mesh_args::{MeshArgs, Role};
+use crate::mesh_args::{MeshArgs, MetricsArgs, Role};
 
 /// Arguments of `vla-mesh serve`.
 #[derive(clap::Args)]
@@ -63,8 +71,19 @@ pub struct WorkerArgs {
     /// Flow-matching steps (flow stage only).
     #[arg(long, default_value_t = vla_worker::DEFAULT_FLOW_STEPS)]
     pub flow_steps: usize,
+    /// Compute precision: f32 (exact, the golden chain) or bf16 (bf16 products, f32 accumulation,
+    /// on the best GEMM kernel this CPU runs, or the one VLA_BF16_KERNEL names).
+    #[arg(long, default_value = "f32", value_parser = parse_precision)]
+    pub precision: Precision,
     #[command(flatten)]
     pub mesh: MeshArgs,
+    #[command(flatten)]
+    pub metrics: MetricsArgs,
+}
+
+fn parse_precision(text: &str) -> Result<Precision, String> {
+    text.parse()
+        .map_err(|e: vla_runtime::RuntimeError| e.to_string())
 }
 
 impl WorkerArgs {
@@ -82,6 +101,7 @@ impl WorkerArgs {
         config.queue_depth = self.queue_depth;
         config.max_batch = self.max_batch;
         config.flow_steps = self.flow_steps;
+        config.precision = self.precision;
         config
     }
 }
@@ -110,6 +130,8 @@ pub struct RouterArgs {
     pub max_frame_bytes: usize,
     #[command(flatten)]
     pub mesh: MeshArgs,
+    #[command(flatten)]
+    pub metrics: MetricsArgs,
 }
 
 impl RouterArgs {
@@ -179,13 +201,7 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
 pub fn run(args: Args) -> Result<ExitCode> {
     runtime()?.block_on(async move {
         match args.what {
-            Serve::Router(r) => {
-                let config = r.config()?;
-                let listen = r.mesh.listen_endpoints(Role::Hub)?;
-                let session = r.mesh.listening_on(listen.clone()).open(Role::Hub).await?;
-                println!("router listening on {}", listen.join(" "));
-                vla_router::run(session, config, shutdown_signal()).await?;
-            }
+            Serve::Router(r) => serve_router(r).await?,
             Serve::Vision(w) => serve_worker(Stage::Vision, w).await?,
             Serve::Llm(w) => serve_worker(Stage::Llm, w).await?,
             Serve::Flow(w) => serve_worker(Stage::Flow, w).await?,
@@ -195,9 +211,41 @@ pub fn run(args: Args) -> Result<ExitCode> {
     })
 }
 
+async fn serve_router(args: RouterArgs) -> Result<()> {
+    let config = args.config()?;
+    let listen = args.mesh.listen_endpoints(Role::Hub)?;
+    let session = args
+        .mesh
+        .listening_on(listen.clone())
+        .open(Role::Hub)
+        .await?;
+    println!("router listening on {}", listen.join(" "));
+    let router = vla_router::start(session, config).await?;
+    let exporter = Exporter::new()
+        .with_registry(router.registry())
+        .with_readiness(router.readiness());
+    let metrics = args.metrics.serve(exporter).await?;
+    shutdown_signal().await;
+    router.shutdown().await?;
+    if let Some(metrics) = metrics {
+        metrics.shutdown().await;
+    }
+    Ok(())
+}
+
 async fn serve_worker(stage: Stage, args: WorkerArgs) -> Result<()> {
     let config = args.config(stage);
+    let registry = vla_telemetry::registry();
+    let worker_metrics = WorkerMetrics::register(&registry, &config)?;
+    let exporter = Exporter::new()
+        .with_registry(registry)
+        .with_readiness(worker_metrics.readiness());
+    let metrics = args.metrics.serve(exporter).await?;
     let session = args.mesh.open(Role::Member).await?;
-    vla_worker::run(session, config, shutdown_signal()).await?;
-    Ok(())
+    let served = vla_worker::run_with_metrics(session, config, worker_metrics, shutdown_signal());
+    let result = served.await;
+    if let Some(metrics) = metrics {
+        metrics.shutdown().await;
+    }
+    Ok(result?)
 }

@@ -6,7 +6,13 @@
 //! where to send requests. With `--robots N` it also runs a simulated fleet for `--duration`
 //! seconds, prints the fleet's report and exits with its status; otherwise it serves until
 //! Ctrl-C.
+//!
+//! With `--metrics-listen HOST:PORT` one HTTP listener serves every component's metrics (the
+//! router's registry, and one registry per worker tagged `component="<stage>"` so the three
+//! workers' `vla_worker_ready` stay apart), `/healthz`, and `/readyz` (ready once the router is
+//! and every worker has loaded).
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
@@ -17,10 +23,11 @@ use vla_router::{RouterConfig, ServedModel};
 use vla_runtime::models::foundry_vla::init::{write_model, Preset};
 use vla_runtime::models::foundry_vla::FoundryVlaConfig;
 use vla_runtime::weights::StoreAs;
-use vla_worker::WorkerConfig;
+use vla_telemetry::{Exporter, MetricsServer, Readiness};
+use vla_worker::{WorkerConfig, WorkerMetrics};
 
 use crate::fleet::FleetPlan;
-use crate::mesh_args::{MeshArgs, Role};
+use crate::mesh_args::{MeshArgs, MetricsArgs, Role};
 
 /// Arguments of `vla-mesh up`.
 #[derive(clap::Args)]
@@ -45,6 +52,8 @@ pub struct Args {
     max_queue_delay_ms: u64,
     #[command(flatten)]
     mesh: MeshArgs,
+    #[command(flatten)]
+    metrics: MetricsArgs,
 }
 
 /// The folder name, as a model id.
@@ -75,6 +84,17 @@ pub fn embedded_model() -> Result<PathBuf> {
     }
 }
 
+/// How an embedded mesh is set up, beyond its Zenoh flags.
+#[derive(Clone, Debug)]
+pub struct MeshSettings {
+    /// The router's batch limit.
+    pub max_batch: usize,
+    /// The router's queue delay.
+    pub max_queue_delay: Duration,
+    /// Where one listener serves every component's metrics (none when `None`).
+    pub metrics_listen: Option<SocketAddr>,
+}
+
 /// A running embedded mesh: router and one worker per stage, each on its own session.
 pub struct EmbeddedMesh {
     /// The router.
@@ -83,6 +103,8 @@ pub struct EmbeddedMesh {
     pub workers: Vec<vla_worker::WorkerHandle>,
     /// Where the router listens.
     pub endpoints: Vec<String>,
+    /// The metrics listener serving every component, when one was asked for.
+    pub metrics: Option<MetricsServer>,
 }
 
 impl EmbeddedMesh {
@@ -91,8 +113,7 @@ impl EmbeddedMesh {
         dir: &Path,
         model: &str,
         mesh: &MeshArgs,
-        max_batch: usize,
-        max_queue_delay: Duration,
+        settings: &MeshSettings,
     ) -> Result<EmbeddedMesh> {
         let endpoints = mesh.listen_endpoints(Role::Hub)?;
         let router_session = mesh.listening_on(endpoints.clone()).open(Role::Hub).await?;
@@ -101,21 +122,38 @@ impl EmbeddedMesh {
             dir: dir.to_owned(),
         }]);
         router_config.fleet = mesh.fleet.clone();
-        router_config.max_batch = max_batch;
-        router_config.max_queue_delay = max_queue_delay;
+        router_config.max_batch = settings.max_batch;
+        router_config.max_queue_delay = settings.max_queue_delay;
         let router = vla_router::start(router_session, router_config).await?;
         let member = MeshArgs {
             connect: endpoints.clone(),
             listen: vec![],
             ..mesh.clone()
         };
-        let mut workers = Vec::new();
-        for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
+        let stages = [Stage::Vision, Stage::Llm, Stage::Flow];
+        let mut exporter = Exporter::new().with_registry(router.registry());
+        let mut readiness = vec![router.readiness()];
+        let mut planned = Vec::new();
+        for stage in stages {
             let mut config = WorkerConfig::new(stage, dir);
             config.fleet = mesh.fleet.clone();
             config.model_id = model.to_owned();
+            let registry = vla_telemetry::tagged_registry(stage.as_str())?;
+            let metrics = WorkerMetrics::register(&registry, &config)?;
+            exporter = exporter.with_registry(registry);
+            readiness.push(metrics.readiness());
+            planned.push((config, metrics));
+        }
+        let listener = MetricsArgs {
+            metrics_listen: settings.metrics_listen,
+        };
+        let metrics = listener
+            .serve(exporter.with_readiness(Readiness::all(readiness)))
+            .await?;
+        let mut workers = Vec::new();
+        for (config, worker_metrics) in planned {
             let session = member.open(Role::Member).await?;
-            workers.push(vla_worker::start(session, config).await?);
+            workers.push(vla_worker::start_with_metrics(session, config, worker_metrics).await?);
         }
         for stage in [Stage::Vision, Stage::Llm, Stage::Flow] {
             tokio::time::timeout(
@@ -129,6 +167,7 @@ impl EmbeddedMesh {
             router,
             workers,
             endpoints,
+            metrics,
         })
     }
 
@@ -143,12 +182,15 @@ impl EmbeddedMesh {
         .await
     }
 
-    /// Stops the workers, then the router.
+    /// Stops the workers, then the router, then the metrics listener.
     pub async fn stop(self) -> Result<()> {
         for worker in self.workers {
             worker.stop().await?;
         }
         self.router.shutdown().await?;
+        if let Some(metrics) = self.metrics {
+            metrics.shutdown().await;
+        }
         Ok(())
     }
 }
@@ -163,13 +205,24 @@ pub fn run(args: Args) -> Result<ExitCode> {
         FoundryVlaConfig::from_dir(&dir).with_context(|| format!("reading {}", dir.display()))?;
     let model = folder_id(&dir);
     super::serve::runtime()?.block_on(async move {
-        let delay = Duration::from_millis(args.max_queue_delay_ms);
-        let mesh = EmbeddedMesh::start(&dir, &model, &args.mesh, args.max_batch, delay).await?;
+        let settings = MeshSettings {
+            max_batch: args.max_batch,
+            max_queue_delay: Duration::from_millis(args.max_queue_delay_ms),
+            metrics_listen: args.metrics.metrics_listen,
+        };
+        let mesh = EmbeddedMesh::start(&dir, &model, &args.mesh, &settings).await?;
         let endpoints = mesh.endpoints.clone();
         println!("vla-mesh up: serving model `{model}` from {}", dir.display());
         println!("  router endpoint: {}", endpoints.join(" "));
         println!("  send requests to: {}", keys::infer(&args.mesh.fleet, &model)?);
-        println!("  metrics: not exported yet (see the operations issue)");
+        match &mesh.metrics {
+            Some(server) => println!(
+                "  metrics: {} (also /healthz, /readyz on http://{})",
+                server.url(),
+                server.local_addr()
+            ),
+            None => println!("  metrics: off (--metrics-listen HOST:PORT serves them)"),
+        }
         let code = match args.robots {
             Some(robots) => {
                 let session = mesh.client(&args.mesh).await?;
