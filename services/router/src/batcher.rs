@@ -24,6 +24,9 @@
 //! moments; it matters most for the flow stage, whose cost barely grows with the batch. Every
 //! wake-up (push, lease release, replica change) goes through one [`Notify`] whose permit
 //! survives until the loop next waits, so no event is lost between a check and the wait.
+//!
+//! Metrics: the queue-depth gauge is set after every change of the queue ([`StageQueue::with`]),
+//! and each item's time in the queue is observed when its batch is popped.
 
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};

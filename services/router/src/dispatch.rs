@@ -28,6 +28,10 @@
 //!
 //! An error reply (`query.reply_err`) may carry a `StageBatchReply` frame (its first item error is
 //! taken as the batch's) or plain UTF-8 text (taken as an `internal` message).
+//!
+//! Metrics, per attempt: the batch size and an in-flight batch when it is sent; the time to the
+//! worker's reply when one came (a good reply, an error reply or a malformed one); a failed
+//! attempt, and a retry when the batch goes out again.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;

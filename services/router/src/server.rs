@@ -27,6 +27,12 @@
 //! panic, a cancelled task) its `Drop` answers `internal` synchronously. A query on a key that is
 //! not a concrete `vla/<fleet>/infer/<model>` (a wildcard) has no key to reply on, so it gets the
 //! `InferReply` frame through `reply_err` instead.
+//!
+//! Metrics (crate::metrics): the [`Responder`] counts every reply it sends (outcome, latency,
+//! deadline misses) under the key's model, so no path can answer without being counted. An
+//! item refused at a stage (a full or expired queue, no replica, a failed batch, a worker's
+//! per-item error, or the request's deadline passing while it waited there) is counted once,
+//! against that stage, by `walk` and `handle`.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};

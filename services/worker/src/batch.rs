@@ -8,6 +8,8 @@
 //! held up by a busy worker (its own default FIFO would block when full). The serving loop pulls
 //! from the queue only when a compute slot is free, so the queue holds batches waiting, not
 //! batches computing.
+//!
+//! Every refusal here is counted as a batch answered `overloaded` or `unavailable`.
 
 use std::time::Instant;
 

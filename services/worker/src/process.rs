@@ -7,6 +7,10 @@
 //! `StageBatchReply` with per-item results. A frame that does not decode becomes an
 //! [`Answer::ReplyErr`] carrying [`error_frame`]; everything after decoding is an
 //! [`Answer::Reply`], with a batch-level failure repeated on every item.
+//!
+//! Each answer is counted once in the worker's metrics: an undecodable frame as a batch refused
+//! `invalid_request`; otherwise the batch's compute time, its outcome (`ok`, or the code of a
+//! batch-level failure) and, for a processed batch, its items and per-item error codes.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};

@@ -13,6 +13,11 @@
 //! undeclares the liveliness token (its Delete tells the router this replica is gone) and only
 //! then the queryables. Keeping the stage queryable until last means a query in flight during
 //! shutdown gets an explicit `unavailable` rather than an empty reply set.
+//!
+//! Metrics ([`crate::metrics`]): once the token is declared, the stage's precision and kernel
+//! are logged and exported and the worker turns ready; stopping turns it not ready before
+//! anything else, so a load balancer stops sending first. Each computing batch holds an
+//! in-flight mark for as long as its blocking task runs.
 
 use std::future::Future;
 use std::panic::{catch_unwind, AssertUnwindSafe};
