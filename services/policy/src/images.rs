@@ -1,7 +1,7 @@
 //! Camera images: decoding, the preprocessing resize and the 224 center crop.
 //!
 //! What it owns: [`RgbImage`] (8-bit RGB, row-major HWC), decoding JPEG/PNG or raw RGB8 bytes
-//! with size limits checked before allocation, PIL-style crop boxes (zero fill outside the
+//! with size limits checked before allocation (and encoding them, for clients and tests), PIL-style crop boxes (zero fill outside the
 //! image), `resize_and_crop_image` and `center_crop`. The resamplers live in `resample`, the
 //! SmolVLM processor in `processor`.
 //!
@@ -210,6 +210,44 @@ fn decode_encoded(what: &str, bytes: &[u8]) -> Result<RgbImage> {
     Ok(RgbImage::from_parts(width, height, rgb.into_raw()))
 }
 
+/// Encodes an image as PNG (lossless), e.g. for a robot or a simulator that sends compressed
+/// frames.
+pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let encoder = image::codecs::png::PngEncoder::new(&mut out);
+    image::ImageEncoder::write_image(
+        encoder,
+        &img.data,
+        img.width,
+        img.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| PolicyError::ImageFormat {
+        what: "png encoder".into(),
+        reason: e.to_string(),
+    })?;
+    Ok(out)
+}
+
+/// Encodes an image as baseline JPEG of `quality` (1–100).
+pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let encoder =
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100));
+    image::ImageEncoder::write_image(
+        encoder,
+        &img.data,
+        img.width,
+        img.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| PolicyError::ImageFormat {
+        what: "jpeg encoder".into(),
+        reason: e.to_string(),
+    })?;
+    Ok(out)
+}
+
 /// `image_resizing_method` of the preprocessing config (`ImageResizingMethod`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ResizeMethod {
@@ -379,5 +417,20 @@ mod tests {
         assert_eq!(ResizeMethod::from_name("bogus"), None);
         let err = resize_and_crop_image(&ramp(8, 8), 4, 4, ResizeMethod::ResizeNoCrop).unwrap_err();
         assert!(matches!(err, PolicyError::UnsupportedImageOption { .. }));
+    }
+
+    #[test]
+    fn png_round_trips_exactly_and_jpeg_decodes_to_the_same_size() {
+        let img = ramp(17, 9);
+        let png = encode_png(&img).unwrap();
+        assert_eq!(
+            decode_image("p", &ImageEncoding::Encoded, &png).unwrap(),
+            img
+        );
+        let jpeg = encode_jpeg(&img, 95).unwrap();
+        let back = decode_image("j", &ImageEncoding::Encoded, &jpeg).unwrap();
+        assert_eq!((back.width(), back.height()), (17, 9));
+        let truncated = &png[..png.len() / 2];
+        assert!(decode_image("t", &ImageEncoding::Encoded, truncated).is_err());
     }
 }

@@ -53,7 +53,7 @@ pub use config::{
 };
 pub use error::{PolicyError, Result, StepError};
 pub use gripper::GripperField;
-pub use images::{decode_image, ImageEncoding, ResizeMethod, RgbImage};
+pub use images::{decode_image, encode_jpeg, encode_png, ImageEncoding, ResizeMethod, RgbImage};
 pub use layout::{AbsoluteAction, ActionPose, LayoutParams, PolicyLayout};
 pub use normalizer::{RoboticsNormalizer, WindowShape};
 pub use observation::{ArmPose, Observation, PosesAndGrippers};

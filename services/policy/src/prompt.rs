@@ -324,6 +324,16 @@ impl PromptProcessor {
         self.action_token_id
     }
 
+    /// The id of the `<image>` placeholder.
+    pub fn image_token_id(&self) -> u32 {
+        self.image_token_id
+    }
+
+    /// The tokenizer's vocabulary size, added tokens included.
+    pub fn vocab_size(&self) -> usize {
+        self.tokenizer.get_vocab_size(true)
+    }
+
     /// The chat template, if the folder has one.
     pub fn template(&self) -> Option<&ChatTemplate> {
         self.template.as_ref()
