@@ -125,17 +125,6 @@ struct Mesh {
     mesh_config: PathBuf,
     hub_endpoint: String,
     logs: PathBuf,
-    // TEMPORARY until --metrics-listen lands.
-    metrics: bool,
-}
-
-// TEMPORARY until --metrics-listen lands.
-fn router_has_metrics_flag() -> bool {
-    let out = std::process::Command::new(common::BIN)
-        .args(["serve", "router", "--help"])
-        .output()
-        .unwrap();
-    String::from_utf8_lossy(&out.stdout).contains("--metrics-listen")
 }
 
 /// The long-running processes (everything but one-shot fleets), by name.
@@ -191,10 +180,7 @@ impl Mesh {
             "--max-queue-delay-ms",
             "10",
         ]);
-        let metrics = router_has_metrics_flag();
-        if metrics {
-            router.extend(strings(&["--metrics-listen", METRICS]));
-        }
+        router.extend(strings(&["--metrics-listen", METRICS]));
         lab.spawn("hub", "router", bin, &router, &[], false);
         for (host, stage, id) in [
             ("vf", "vision", "vision-a"),
@@ -237,7 +223,6 @@ impl Mesh {
             mesh_config: mesh_config_path,
             hub_endpoint,
             logs,
-            metrics,
         }
     }
 
@@ -297,17 +282,34 @@ impl Mesh {
         }
     }
 
-    /// The router's `vla_router_stage_live_replicas` for `stage`, if it exports one.
-    fn live_replicas(&mut self, stage: &str) -> Option<f64> {
+    /// The router's sample of `name` whose labels contain `label` ("" for none), if any.
+    fn router_metric(&mut self, name: &str, label: &str) -> Option<f64> {
         let (status, body) = self.router_http("/metrics");
         if status != 200 {
             return None;
         }
-        metric_value(
-            &body,
+        metric_values(&body, name, label).into_iter().next()
+    }
+
+    /// The router's `vla_router_stage_live_replicas` for `stage`, if it exports one.
+    fn live_replicas(&mut self, stage: &str) -> Option<f64> {
+        self.router_metric(
             "vla_router_stage_live_replicas",
             &format!("stage=\"{stage}\""),
         )
+    }
+
+    /// Replies the router has counted as `unavailable`, over all models.
+    fn unavailable_replies(&mut self) -> f64 {
+        let (status, body) = self.router_http("/metrics");
+        assert_eq!(status, 200, "router /metrics: {body}");
+        metric_values(
+            &body,
+            "vla_router_requests_total",
+            "outcome=\"unavailable\"",
+        )
+        .iter()
+        .sum()
     }
 
     /// Polls `/readyz` every 100 ms until it answers `status`; the time that took.
@@ -376,13 +378,16 @@ impl Mesh {
     }
 }
 
-/// The value of the sample of `name` whose labels contain `label`, in Prometheus text format.
-fn metric_value(body: &str, name: &str, label: &str) -> Option<f64> {
+/// The values of the samples of `name` whose labels contain `label`, in Prometheus text format.
+fn metric_values(body: &str, name: &str, label: &str) -> Vec<f64> {
     body.lines()
-        .filter(|l| l.starts_with(name) && l[name.len()..].starts_with('{'))
-        .find(|l| l.contains(label))
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|v| v.trim().parse().ok())
+        .filter(|l| {
+            l.strip_prefix(name)
+                .is_some_and(|rest| rest.starts_with('{') || rest.starts_with(' '))
+        })
+        .filter(|l| l.contains(label))
+        .filter_map(|l| l.rsplit(' ').next()?.trim().parse().ok())
+        .collect()
 }
 
 #[test]
@@ -392,9 +397,9 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
     }
     let mut mesh = Mesh::start();
     let up = mesh.wait_served(Duration::from_secs(120));
-    if mesh.metrics {
-        mesh.wait_readyz(200, Instant::now(), Duration::from_secs(30));
-    }
+    let (status, body) = mesh.router_http("/healthz");
+    assert_eq!((status, body.trim()), (200, "ok"), "router /healthz");
+    mesh.wait_readyz(200, Instant::now(), Duration::from_secs(30));
     let workers = mesh
         .robots
         .call("workers", "", Duration::from_secs(10))
@@ -405,9 +410,8 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
             "{id} not live seen from robots: {workers}"
         );
     }
-    if mesh.metrics {
-        mesh.wait_live("llm", 2.0, Instant::now(), Duration::from_secs(30));
-    }
+    mesh.wait_live("llm", 2.0, Instant::now(), Duration::from_secs(30));
+    assert_eq!(mesh.router_metric("vla_router_ready", ""), Some(1.0));
     eprintln!("multihost: mesh served across hosts {up:?} after start");
 
     // 1. Requests cross robots -> hub -> vf -> llm -> vf -> hub -> robots, exactly.
@@ -456,6 +460,7 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
         "vla-mesh robots across hosts failed ({status})"
     );
     let pids = mesh.serving_pids();
+    let unavailable_before = mesh.unavailable_replies();
 
     // 2. Pull the llm host's cable at the switch.
     let cut = Instant::now();
@@ -469,17 +474,15 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
                 .send("infer", &format!("{r} {t} {LONG_DEADLINE_MS}"))
         })
         .collect();
-    let (mut detected, mut live_gone) = (Duration::ZERO, Duration::ZERO);
-    if mesh.metrics {
-        detected = mesh.wait_readyz(503, cut, Duration::from_secs(15));
-        live_gone = mesh.wait_live("llm", 0.0, cut, Duration::from_secs(15));
-        for stage in ["vision", "flow"] {
-            assert_eq!(
-                mesh.live_replicas(stage),
-                Some(1.0),
-                "{stage} replicas should be untouched"
-            );
-        }
+    let detected = mesh.wait_readyz(503, cut, Duration::from_secs(15));
+    let live_gone = mesh.wait_live("llm", 0.0, cut, Duration::from_secs(15));
+    assert_eq!(mesh.router_metric("vla_router_ready", ""), Some(0.0));
+    for stage in ["vision", "flow"] {
+        assert_eq!(
+            mesh.live_replicas(stage),
+            Some(1.0),
+            "{stage} replicas should be untouched"
+        );
     }
     let prompt_limit = Duration::from_millis(2 * LEASE_MS + 3000);
     let mut caught_slowest = Duration::ZERO;
@@ -508,6 +511,12 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
         slowest_refusal < Duration::from_secs(2),
         "refusals took up to {slowest_refusal:?}"
     );
+    let counted = mesh.unavailable_replies() - unavailable_before;
+    assert!(
+        counted >= (caught.len() + later.len()) as f64,
+        "the router counted {counted} unavailable replies, sent {}",
+        caught.len() + later.len()
+    );
     // Keep the link down past the workers' own lease, so they lose their sessions too.
     std::thread::sleep(Duration::from_millis(LEASE_MS + 1000));
     let outage = cut.elapsed();
@@ -515,11 +524,9 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
     // 3. Plug it back: the same processes serve again.
     let plugged = Instant::now();
     mesh.lab.set_link("llm", true);
-    let (mut ready_again, mut both_back) = (Duration::ZERO, Duration::ZERO);
-    if mesh.metrics {
-        ready_again = mesh.wait_readyz(200, plugged, Duration::from_secs(30));
-        both_back = mesh.wait_live("llm", 2.0, plugged, Duration::from_secs(30));
-    }
+    let ready_again = mesh.wait_readyz(200, plugged, Duration::from_secs(30));
+    let both_back = mesh.wait_live("llm", 2.0, plugged, Duration::from_secs(30));
+    assert_eq!(mesh.router_metric("vla_router_ready", ""), Some(1.0));
     mesh.wait_served(Duration::from_secs(30));
     let served_again = plugged.elapsed();
     let requests: Vec<(u64, u64)> = (0..8).flat_map(|r| (5..7).map(move |t| (r, t))).collect();
