@@ -35,6 +35,8 @@ enum Command {
     Bench(commands::bench::Args),
     /// Benchmark the mesh: overhead over the in-process pipeline, flow batching, router saturation.
     BenchMesh(commands::bench_mesh::Args),
+    /// Serve a published policy to robots: observations in, absolute actions out, via a router.
+    Gateway(commands::gateway::Args),
     /// Run one mesh process: a stage worker or the router.
     Serve(commands::serve::Args),
     /// Run the embedded default mesh (router + one worker per stage) on a built-in tiny model.
@@ -60,6 +62,7 @@ fn main() -> ExitCode {
         Command::Infer(args) => commands::infer::run(args),
         Command::Bench(args) => commands::bench::run(args),
         Command::BenchMesh(args) => commands::bench_mesh::run(args),
+        Command::Gateway(args) => commands::gateway::run(args),
         Command::Serve(args) => commands::serve::run(args),
         Command::Up(args) => commands::up::run(args),
         Command::Robots(args) => commands::robots::run(args),

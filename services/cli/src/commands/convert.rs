@@ -5,7 +5,9 @@
 //!
 //! - **Foundry-VLA** (a vla_foundry folder with `config.yaml`): the checkpoint is picked as the
 //!   reference server picks it, `checkpoints/ema_N.pt` when config.yaml has `ema.enabled`, else
-//!   `checkpoints/checkpoint_N.pt`, highest N, and written to `DIR/model.safetensors`. The
+//!   `checkpoints/checkpoint_N.pt`, highest N, and written to `DIR/model.safetensors` with its
+//!   provenance marker (or, for a read-only folder, to its cache folder, which is then the one
+//!   to serve): the same code as convert-on-first-use, [`vla_checkpoint::published`]. The
 //!   top-level key (`state_dict` / `ema_state_dict`) is found automatically and the
 //!   `_orig_mod.` / `module.` prefixes are stripped.
 //! - **VAT** (the authors' checkpoint folder: `vision_backbone--STEP_checkpoint.pt`,
@@ -19,10 +21,12 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
+use vla_checkpoint::published::{
+    ConvertPhase, PrepareOptions, PreparedWeights, PublishedFolder, MODEL_FILES,
+};
 use vla_checkpoint::{
     read_checkpoint_with_options, write_safetensors_with_progress, ReadOptions, StateDict,
 };
-use vla_runtime::models::foundry_vla::config::{read_yaml, RawExperiment};
 
 mod vat;
 
@@ -89,17 +93,63 @@ pub fn run(args: Args) -> Result<ExitCode> {
             );
         }
     }
-    let (input, output) = match (args.checkpoint, args.output, args.model) {
-        (Some(input), Some(output), None) => (input, output),
-        (None, None, Some(dir)) => (
-            pick_checkpoint(&dir)?,
-            vla_runtime::models::foundry_vla::weights_path(&dir),
-        ),
+    match (args.checkpoint, args.output, args.model) {
+        (Some(input), Some(output), None) => {
+            convert_file(&input, &output)?;
+            println!("wrote {}", output.display());
+        }
+        (None, None, Some(dir)) => {
+            let prepared = convert_model_dir(&dir, true)?;
+            println!("wrote {}", prepared.weights.display());
+        }
         _ => bail!("give either CHECKPOINT --output FILE, or --model DIR"),
-    };
-    convert_file(&input, &output)?;
-    println!("wrote {}", output.display());
+    }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Prepares a vla_foundry folder's `model.safetensors` from the checkpoint the reference server
+/// would load ([`vla_checkpoint::published`]): in the folder when it is writable, else in its
+/// cache folder. `force` converts even when up-to-date weights exist. Progress bars on stderr.
+pub fn convert_model_dir(dir: &Path, force: bool) -> Result<PreparedWeights> {
+    let folder = PublishedFolder::open(dir, &MODEL_FILES)?;
+    if force && folder.checkpoint().is_none() {
+        let prefix = if folder.ema_enabled() {
+            "ema_"
+        } else {
+            "checkpoint_"
+        };
+        bail!(
+            "{} has no checkpoints/{prefix}N.pt to convert (config.yaml has ema.enabled: {})",
+            dir.display(),
+            folder.ema_enabled()
+        );
+    }
+    let bar = super::progress_bar(0, "reading");
+    let mut phase_seen = ConvertPhase::Reading;
+    let mut on_progress = |phase: ConvertPhase, done: u64, total: u64| {
+        if phase != phase_seen {
+            phase_seen = phase;
+            bar.set_message("writing");
+        }
+        bar.set_length(total);
+        bar.set_position(done);
+    };
+    let options = PrepareOptions {
+        force,
+        ..PrepareOptions::default()
+    };
+    let prepared = folder
+        .prepare_weights(&options, Some(&mut on_progress))
+        .with_context(|| format!("preparing the weights of {}", dir.display()))?;
+    bar.finish_and_clear();
+    if prepared.model_dir != dir {
+        eprintln!(
+            "{} is read-only: serve the converted folder {}",
+            dir.display(),
+            prepared.model_dir.display()
+        );
+    }
+    Ok(prepared)
 }
 
 /// Converts one `.pt` file, with progress bars for the read and the write.
@@ -126,39 +176,4 @@ pub fn write_with_progress(dict: &StateDict, output: &Path) -> Result<()> {
         .with_context(|| format!("writing {}", output.display()))?;
     bar.finish_and_clear();
     Ok(())
-}
-
-/// The checkpoint the reference server would load from a model folder.
-pub fn pick_checkpoint(dir: &Path) -> Result<PathBuf> {
-    let config: RawExperiment = read_yaml(&dir.join("config.yaml"))?;
-    let ema = config.ema.is_some_and(|e| e.enabled);
-    let prefix = if ema { "ema_" } else { "checkpoint_" };
-    let folder = dir.join("checkpoints");
-    let entries =
-        std::fs::read_dir(&folder).with_context(|| format!("listing {}", folder.display()))?;
-    let mut best: Option<(u64, PathBuf)> = None;
-    for entry in entries {
-        let path = entry?.path();
-        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
-            continue;
-        };
-        let Some(number) = name
-            .strip_prefix(prefix)
-            .and_then(|n| n.strip_suffix(".pt"))
-        else {
-            continue;
-        };
-        if let Ok(n) = number.parse::<u64>() {
-            if best.as_ref().is_none_or(|(b, _)| n > *b) {
-                best = Some((n, path));
-            }
-        }
-    }
-    match best {
-        Some((_, path)) => Ok(path),
-        None => bail!(
-            "{} has no {prefix}N.pt (config.yaml has ema.enabled: {ema})",
-            folder.display()
-        ),
-    }
 }

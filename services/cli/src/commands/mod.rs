@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod bench_mesh;
 pub mod convert;
+pub mod gateway;
 pub mod infer;
 pub mod init_model;
 pub mod robots;
