@@ -1,5 +1,6 @@
 # syntax=docker/dockerfile:1
-# The vla-mesh image: the `vla-mesh` binary and a zenohd of the same zenoh release.
+# The vla-mesh image: the `vla-mesh` binary, which is also the mesh's zenohd (`vla-mesh zenohd`:
+# a zenoh router in the same zenoh release as the mesh, without plugins).
 # Build from the repository root:
 #   docker build -f deploy/Dockerfile -t vla-mesh:latest .
 # (deploy/compose.yaml does this itself.)
@@ -11,11 +12,6 @@ COPY Cargo.toml Cargo.lock ./
 COPY protocol protocol
 COPY services services
 RUN cargo build --release --locked --bin vla-mesh
-# zenohd at exactly the zenoh version Cargo.lock resolved for the mesh, so hub, worker-host
-# routers and mesh processes speak the same protocol release.
-RUN zenoh_version="$(awk '$0 == "name = \"zenoh\"" { getline; gsub(/"/, "", $3); print $3 }' Cargo.lock)" \
-    && test -n "$zenoh_version" \
-    && cargo install --locked zenohd --version "$zenoh_version" --root /out
 
 FROM debian:bookworm-slim
 # curl: the compose health checks call /readyz with it.
@@ -25,7 +21,6 @@ RUN apt-get update \
     && useradd --system --uid 10001 --create-home --home-dir /var/lib/vla-mesh vla \
     && mkdir -p /models && chown vla /models
 COPY --from=build /src/target/release/vla-mesh /usr/local/bin/vla-mesh
-COPY --from=build /out/bin/zenohd /usr/local/bin/zenohd
 COPY deploy/zenoh /etc/vla-mesh/zenoh
 USER vla
 WORKDIR /var/lib/vla-mesh

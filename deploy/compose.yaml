@@ -44,11 +44,12 @@ services:
     command:
       - test -f /models/foundry-vla/model.safetensors || vla-mesh init-model --preset tiny --seed 7 --out /models/foundry-vla
 
-  # The hub router. In a container, 0.0.0.0 is the container's own network only.
+  # The hub router (`vla-mesh zenohd`; Eclipse's zenohd reads the same file). In a container,
+  # 0.0.0.0 is the container's own network only.
   zenohd:
     image: vla-mesh:latest
     restart: unless-stopped
-    command: ["zenohd", "--config", "/etc/vla-mesh/zenoh/hub.json5", "--listen", "tcp/0.0.0.0:7447"]
+    command: ["vla-mesh", "zenohd", "--config", "/etc/vla-mesh/zenoh/hub.json5", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "127.0.0.1:7447:7447"
 
@@ -79,6 +80,8 @@ services:
       - foundry-vla
       - --zenoh-config
       - /etc/vla-mesh/zenoh/member.json5
+      - --mode
+      - client
       - --connect
       - tcp/zenohd:7447
       - --metrics-listen
@@ -98,6 +101,8 @@ services:
       - foundry-vla
       - --zenoh-config
       - /etc/vla-mesh/zenoh/member.json5
+      - --mode
+      - client
       - --connect
       - tcp/zenohd:7447
       - --metrics-listen
@@ -115,6 +120,8 @@ services:
       - foundry-vla
       - --zenoh-config
       - /etc/vla-mesh/zenoh/member.json5
+      - --mode
+      - client
       - --connect
       - tcp/zenohd:7447
       - --metrics-listen

@@ -23,7 +23,9 @@ data:
     }
   member.json5: |
     {
-      mode: "peer",
+      // Workers run with --mode client, the router as the hub's one peer (see
+      // deploy/zenoh/member.json5 for why).
+      mode: "client",
       connect: {
         endpoints: ["tcp/vla-mesh-zenohd:7447"],
         // Pods may start before the hub: retry forever rather than crash-loop.
@@ -31,7 +33,7 @@ data:
         exit_on_failure: false,
         retry: { period_init_ms: 250, period_max_ms: 2000, period_increase_factor: 2 },
       },
-      listen: { endpoints: ["tcp/127.0.0.1:0"] },
+      listen: { endpoints: { peer: ["tcp/127.0.0.1:0"] } },
       scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
       transport: { link: { tx: { lease: 3000, keep_alive: 4 } } },
     }

@@ -52,6 +52,8 @@ spec:
             - foundry-vla
             - --zenoh-config
             - /etc/vla-mesh/zenoh/member.json5
+            - --mode
+            - client
             - --metrics-listen
             - "0.0.0.0:9400"
           ports:

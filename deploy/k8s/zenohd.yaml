@@ -1,4 +1,5 @@
-# The zenohd hub: every mesh pod and every robot connects to the `vla-mesh-zenohd` Service.
+# The zenohd hub (`vla-mesh zenohd`, a plain zenoh router): every mesh pod and every robot
+# connects to the `vla-mesh-zenohd` Service.
 # Robots outside the cluster reach it through a LoadBalancer or NodePort Service of your choice
 # on port 7447 (not created here: it exposes the mesh).
 apiVersion: apps/v1
@@ -29,7 +30,7 @@ spec:
       containers:
         - name: zenohd
           image: vla-mesh:latest
-          command: ["zenohd", "--config", "/etc/vla-mesh/zenoh/hub.json5"]
+          command: ["vla-mesh", "zenohd", "--config", "/etc/vla-mesh/zenoh/hub.json5"]
           ports:
             - name: zenoh
               containerPort: 7447
