@@ -18,15 +18,15 @@ use vla_runtime::RuntimeError;
 #[non_exhaustive]
 pub enum GatewayError {
     /// The published policy folder is incomplete or unreadable.
-    #[error("policy folder: {0}")]
+    #[error(transparent)]
     Folder(#[from] CheckpointError),
     /// The model configs (config.yaml, vlm_config_model.yaml) do not resolve.
-    #[error("model config of {dir}: {source}")]
+    #[error("model config of {dir}: {error}")]
     ModelConfig {
         /// The policy folder.
         dir: PathBuf,
         /// The runtime's reason.
-        source: Box<RuntimeError>,
+        error: Box<RuntimeError>,
     },
     /// The policy side (data params, processor folder) disagrees with the model config.
     #[error("{what}: the policy files say {policy}, the model config says {model}")]
@@ -50,15 +50,15 @@ pub enum GatewayError {
         reason: String,
     },
     /// One camera frame could not be decoded or preprocessed.
-    #[error("image {slot}: {source}")]
+    #[error("image {slot}: {error}")]
     Image {
         /// The image slot, `<camera>_t<frame>`.
         slot: String,
         /// The image path's error.
-        source: PolicyError,
+        error: PolicyError,
     },
     /// A frame did not decode, or a reply could not be encoded.
-    #[error("frame: {0}")]
+    #[error(transparent)]
     Frame(#[from] ProtocolError),
     /// The router answered with a typed error.
     #[error("router: {0}")]

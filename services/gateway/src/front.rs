@@ -489,9 +489,9 @@ fn encode(
         .map(|frame| {
             let Some(frame) = frame else { return Ok(None) };
             let slot = image_tensor_name(&frame.image.camera, frame.image.frame);
-            let image_err = |source| GatewayError::Image {
+            let image_err = |error| GatewayError::Image {
                 slot: slot.clone(),
-                source,
+                error,
             };
             let rgb: RgbImage = frame.image.image.decode(&slot).map_err(image_err)?;
             let image = if frame.reset_frame {

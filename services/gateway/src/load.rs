@@ -48,9 +48,9 @@ pub fn load_policy(
 ) -> Result<LoadedPolicy, GatewayError> {
     let folder = PublishedFolder::open(policy_dir, &POLICY_FILES)?;
     let model =
-        FoundryVlaConfig::from_dir(policy_dir).map_err(|source| GatewayError::ModelConfig {
+        FoundryVlaConfig::from_dir(policy_dir).map_err(|error| GatewayError::ModelConfig {
             dir: policy_dir.to_path_buf(),
-            source: Box::new(source),
+            error: Box::new(error),
         })?;
     let configs = CheckpointConfigs::load(policy_dir)?;
     let image_config = SmolVlmImageConfig::from_dir(processor_dir)?;

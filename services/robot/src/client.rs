@@ -15,6 +15,8 @@
 //! A failed replan (a typed gateway error, no reply) returns the error and leaves the buffer and
 //! counter as they were, so the next step replans again, exactly like the reference's failed
 //! model call; the robot decides whether to hold, retry or fall back from [`RobotError::code`].
+//! With [`ClientConfig::verify_frames`] (the default) a JPEG or PNG frame that does not decode
+//! is refused at its own step, before it enters the buffers.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -60,10 +62,15 @@ pub struct ClientConfig {
     pub noise: NoiseSeeds,
     /// The robot's own cadence and hysteresis thresholds; `None` takes the gateway's.
     pub options: Option<PolicyOptions>,
+    /// Decode every JPEG/PNG frame before it enters the buffers, so a corrupt frame is refused
+    /// at its own step, locally. Without it the gateway finds it at the next replan, and every
+    /// replan whose window still holds the frame fails (up to one per image timestep).
+    pub verify_frames: bool,
 }
 
 impl ClientConfig {
-    /// Fleet `default`, a 10 s replan budget, 2 s margin, mesh-chosen noise, gateway options.
+    /// Fleet `default`, a 10 s replan budget, 2 s margin, mesh-chosen noise, gateway options,
+    /// frames verified.
     pub fn new(model: impl Into<String>, robot_id: impl Into<String>) -> Self {
         Self {
             fleet: "default".into(),
@@ -73,6 +80,7 @@ impl ClientConfig {
             network_margin: Duration::from_secs(2),
             noise: NoiseSeeds::Mesh,
             options: None,
+            verify_frames: true,
         }
     }
 }
@@ -269,6 +277,16 @@ impl PolicyClient {
     /// One control tick: absorbs the observation, fetches a new chunk when the cadence says so,
     /// and returns the command to execute.
     pub async fn step(&mut self, obs: &RobotObservation) -> Result<RobotStep> {
+        if self.config.verify_frames {
+            // Before the state is touched, so a refused observation leaves no trace.
+            for cam in self.state.layout().cameras() {
+                if let Some(img @ (CameraImage::Jpeg(_) | CameraImage::Png(_))) =
+                    obs.images.get(cam)
+                {
+                    img.decode(cam)?;
+                }
+            }
+        }
         let window = self.state.observe(
             &obs.actual,
             &obs.images,

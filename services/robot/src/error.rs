@@ -43,7 +43,7 @@ pub enum RobotError {
         message: String,
     },
     /// A frame could not be encoded or decoded, or a key chunk is invalid.
-    #[error("protocol: {0}")]
+    #[error(transparent)]
     Protocol(#[from] ProtocolError),
     /// An act message breaks a rule of the protocol (a limit, a shape, a duplicate name).
     #[error("act message field `{field}`: {reason}")]
