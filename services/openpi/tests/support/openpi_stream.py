@@ -6,8 +6,9 @@ argument is a JSON spec:
   host, port          where the endpoint listens
   steps               observations to send
   seed                numpy RNG seed for image pixels and state jitter
-  images_hwc          {key: [height, width]}: random uint8 [H, W, 3] images
-  images_chw          {key: [height, width]}: random uint8 [3, H, W] images
+  images_hwc          {key: [height, width]}: random uint8 [H, W, 3] images, or a list of
+                      [key or [key, subkey, ...], [height, width]] for nested dicts
+  images_chw          the same for random uint8 [3, H, W] images
   state               {key: [floats]}: float32 vectors, plus uniform jitter per step
   jitter              half-width of that jitter (default 0)
   prompt_key, prompt  the instruction, when set
@@ -43,12 +44,24 @@ def emit(obj):
     print(json.dumps(obj), flush=True)
 
 
+def entries(images):
+    """(path, (h, w)) pairs of an images spec (a dict of flat keys, or a list of pairs)."""
+    pairs = images.items() if isinstance(images, dict) else images
+    return [([k] if isinstance(k, str) else list(k), dims) for k, dims in pairs]
+
+
+def put(obs, path, value):
+    for key in path[:-1]:
+        obs = obs.setdefault(key, {})
+    obs[path[-1]] = value
+
+
 def observation(spec, rng):
     obs = {}
-    for key, (h, w) in spec.get("images_hwc", {}).items():
-        obs[key] = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-    for key, (h, w) in spec.get("images_chw", {}).items():
-        obs[key] = rng.integers(0, 256, size=(3, h, w), dtype=np.uint8)
+    for path, (h, w) in entries(spec.get("images_hwc", {})):
+        put(obs, path, rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8))
+    for path, (h, w) in entries(spec.get("images_chw", {})):
+        put(obs, path, rng.integers(0, 256, size=(3, h, w), dtype=np.uint8))
     jitter = spec.get("jitter", 0.0)
     for key, values in spec.get("state", {}).items():
         base = np.asarray(values, dtype=np.float32)
@@ -84,9 +97,6 @@ def main():
         reply["step"] = step
         reply["ms"] = (time.monotonic() - start) * 1e3
         reply["state"] = {k: obs[k].tolist() for k in spec.get("state", {})}
-        reply["image_widths"] = {
-            k: int(obs[k].shape[1]) for k in spec.get("images_hwc", {})
-        }
         emit(reply)
     if spec.get("check_error", False):
         try:
