@@ -14,6 +14,8 @@
 //!   that robot's numbers or any process;
 //! - a corrupt frame is refused at its own step by the client; unverified, the gateway refuses
 //!   the replan, and the robot keeps its buffer and counter and replans on its next steps;
+//! - behind the openpi endpoint (`vla_gateway::OpenpiBackend`), one infer with one executed step
+//!   equals the reference's step at open_loop_steps 1, and a bad observation fails alone;
 //! - `vla-mesh convert --model` converts the published folder's EMA checkpoint in place, and the
 //!   gateway refuses folders that miss a file or disagree with the model, naming what is wrong.
 
@@ -27,6 +29,7 @@ use std::time::{Duration, Instant};
 
 use common::{client, free_port, golden_dir, router, scratch, wait_for_workers, worker, Proc, BIN};
 use policy_fixture::{build, trace_calls, write_processor, PolicyFixture, TraceCall, MODEL_ID};
+use vla_gateway::vla_openpi::{CameraImage as OpenpiImage, MappedObservation, PolicyBackend};
 use vla_mesh_protocol::act::{ActOutcome, ActReply, ActRequest, ImageCodec};
 use vla_mesh_protocol::{ErrorCode, WireTensor};
 use vla_policy::{
@@ -153,6 +156,55 @@ fn action_diff(what: &str, got: &PosesAndGrippers, want: &PosesAndGrippers) -> f
     }
     assert!(worst <= 1e-6, "{what}: actions differ by {worst:e}");
     worst
+}
+
+const KEYMAP: &str = r#"
+cameras:
+  scene_right_0: { key: observation/scene_right_0 }
+  scene_left_0: { key: observation/scene_left_0 }
+  wrist_left_plus: { key: observation/wrist_left_plus }
+  wrist_right_minus: { key: observation/wrist_right_minus }
+state:
+  "robot__actual__poses__left::panda__xyz": { key: observation/state, slice: [0, 3] }
+  "robot__actual__poses__right::panda__xyz": { key: observation/state, slice: [3, 6] }
+  "robot__actual__poses__left::panda__rot_6d": { key: observation/state, slice: [6, 12] }
+  "robot__actual__poses__right::panda__rot_6d": { key: observation/state, slice: [12, 18] }
+  "robot__actual__grippers__left::panda_hand": { key: observation/gripper, slice: [0, 1] }
+  "robot__actual__grippers__right::panda_hand": { key: observation/gripper, slice: [1, 2] }
+prompt: { key: prompt }
+"#;
+
+/// What the openpi endpoint hands the backend for a trace call, after the key map above.
+fn openpi_observation(call: &TraceCall) -> MappedObservation {
+    let mut obs = MappedObservation {
+        prompt: Some(call.instruction.clone()),
+        ..Default::default()
+    };
+    for (cam, img) in &call.images {
+        obs.images.insert(
+            cam.clone(),
+            OpenpiImage {
+                width: img.width(),
+                height: img.height(),
+                rgb: img.as_bytes().to_vec(),
+            },
+        );
+    }
+    for (robot, pose) in &call.actual.poses {
+        obs.state.insert(
+            format!("robot__actual__poses__{robot}__xyz"),
+            pose.translation.to_vec(),
+        );
+        obs.state.insert(
+            format!("robot__actual__poses__{robot}__rot_6d"),
+            vla_policy::poses::matrix_to_rot6d(&pose.rotation).to_vec(),
+        );
+    }
+    for (gripper, v) in &call.actual.grippers {
+        obs.state
+            .insert(format!("robot__actual__grippers__{gripper}"), vec![*v]);
+    }
+    obs
 }
 
 fn gateway_proc(fx: &PolicyFixture, port: u16, logs: &Path) -> Proc {
@@ -498,6 +550,52 @@ fn robots_act_through_the_gateway_exactly_like_the_in_process_policy() {
         let retry = d.step(&observations(&calls[9], false).0).await.unwrap();
         assert!(retry.replanned, "the replan succeeds once the frame is out of the window");
         assert_eq!(retry.open_loop_counter, 1);
+
+        // openpi: with one executed step per infer, the backend's first row is the reference's
+        // executed action at open_loop_steps 1; a bad observation fails alone.
+        let one = PolicyOptions {
+            open_loop_steps: 1,
+            ..reference_cadence
+        };
+        let mut ref_o = Reference::new(&fx, one, Arc::clone(&model), 7000);
+        let spec = vla_gateway::load_policy(&fx.policy, &fx.processor, one).unwrap().spec;
+        let front = vla_gateway::PolicyFront::new(
+            session.clone(),
+            spec,
+            vla_gateway::FrontConfig::new(MODEL_ID),
+        );
+        let keymap = vla_gateway::openpi::KeyMap::from_yaml_str(KEYMAP).unwrap();
+        let backend = vla_gateway::OpenpiBackend::new(
+            front,
+            &keymap,
+            vla_gateway::OpenpiConfig {
+                executed_steps: 1,
+                default_instruction: "Do the task".into(),
+                first_seed: Some(7000),
+            },
+        )
+        .unwrap();
+        let mut openpi_session = backend.open_session();
+        let mut worst_o = 0f64;
+        for (i, call) in calls[..4].iter().enumerate() {
+            if i == 2 {
+                let mut bad = openpi_observation(call);
+                bad.images.remove("wrist_left_plus");
+                let err = backend.infer(&mut openpi_session, bad).await.unwrap_err();
+                assert_eq!(err.code, ErrorCode::InvalidRequest, "{err}");
+                assert!(err.message.contains("wrist_left_plus_t0"), "{err}");
+            }
+            let chunk = backend
+                .infer(&mut openpi_session, openpi_observation(call))
+                .await
+                .unwrap();
+            assert_eq!((chunk.horizon(), chunk.action_dim()), (9, 20));
+            let got = layout.executable(chunk.row(0).unwrap()).unwrap();
+            let want = tokio::task::block_in_place(|| ref_o.step(&observations(call, false).1));
+            assert!(want.replanned);
+            worst_o = worst_o.max(action_diff(&format!("openpi call {}", i + 1), &got, &want.action));
+        }
+        eprintln!("max |openpi − in-process|: {worst_o:e}");
     });
     assert!(router.alive(), "router died:\n{}", router.log_text());
     assert!(gateway.alive(), "gateway died:\n{}", gateway.log_text());

@@ -89,6 +89,9 @@ pub enum GatewayError {
         /// Zenoh's reason.
         message: String,
     },
+    /// The openpi endpoint failed (its configuration, or the listener).
+    #[error(transparent)]
+    Openpi(#[from] vla_openpi::OpenpiError),
     /// A blocking task failed to complete (a bug: it panicked).
     #[error("internal: {0}")]
     Internal(String),
@@ -116,6 +119,7 @@ impl GatewayError {
             | GatewayError::BadRouterReply { .. }
             | GatewayError::Zenoh { .. }
             | GatewayError::Internal(_) => ErrorCode::Internal,
+            GatewayError::Openpi(e) => e.code(),
         }
     }
 

@@ -16,6 +16,8 @@
 //! - [`front`]: [`PolicyFront`], the reusable core (`act(window) → chunk`), also behind the
 //!   openpi endpoint;
 //! - [`serve`]: the Zenoh queryable on `vla/<fleet>/act/<model>` ([`start`], [`run`]);
+//! - [`openpi`]: the same front behind openpi's WebSocket endpoint ([`OpenpiBackend`], one
+//!   session of reference-style history per connection);
 //! - [`error`]: [`GatewayError`] and its wire codes.
 
 #![deny(missing_docs)]
@@ -23,9 +25,14 @@
 pub mod error;
 pub mod front;
 pub mod load;
+pub mod openpi;
 pub mod serve;
+
+/// The openpi endpoint crate [`OpenpiBackend`] plugs into (its key map, observation and server).
+pub use vla_openpi;
 
 pub use error::GatewayError;
 pub use front::{ActWindow, ActionChunk, FrontConfig, PolicyFront, WindowImage};
 pub use load::{load_policy, LoadedPolicy};
+pub use openpi::{serve_openpi, OpenpiBackend, OpenpiConfig, OpenpiSession};
 pub use serve::{run, start, GatewayHandle, ServeConfig};

@@ -6,14 +6,16 @@
 //! template, preprocessor_config.json, processor_config.json), checks them against each other,
 //! and answers act requests on `vla/<fleet>/act/<model>` by sending model requests to the
 //! router serving the same model id. It never opens the weights; `--convert-weights` prepares
-//! them (convert-on-first-use) for the workers started on the same folder.
+//! them (convert-on-first-use) for the workers started on the same folder. With
+//! `--openpi-listen` and `--openpi-keymap` the same policy is also served to openpi clients
+//! over WebSocket (`vla_gateway::openpi`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use anyhow::{Context, Result};
-use vla_gateway::{FrontConfig, PolicyFront, ServeConfig};
+use vla_gateway::{FrontConfig, OpenpiBackend, OpenpiConfig, PolicyFront, ServeConfig};
 use vla_policy::PolicyOptions;
 
 use crate::commands::serve::{runtime, shutdown_signal};
@@ -52,6 +54,18 @@ pub struct Args {
     /// cache when the folder is read-only), so the stage workers find it.
     #[arg(long)]
     convert_weights: bool,
+    /// Also serve openpi clients (WebsocketClientPolicy) on this TCP address, e.g.
+    /// 127.0.0.1:8000.
+    #[arg(long, value_name = "HOST:PORT", requires = "openpi_keymap")]
+    openpi_listen: Option<String>,
+    /// The key map from the openpi clients' observation keys to the policy's cameras, state
+    /// fields and prompt (YAML; see services/openpi/README.md).
+    #[arg(long, value_name = "FILE", requires = "openpi_listen")]
+    openpi_keymap: Option<PathBuf>,
+    /// Actions an openpi client executes per infer (default: open-loop steps − 1, the
+    /// reference's cadence); the last of them are the next replan's past actions.
+    #[arg(long, requires = "openpi_listen")]
+    openpi_executed_steps: Option<usize>,
     #[command(flatten)]
     mesh: MeshArgs,
 }
@@ -87,10 +101,43 @@ pub fn run(args: Args) -> Result<ExitCode> {
     runtime()?.block_on(async move {
         let session = args.mesh.open(Role::Member).await?;
         let front = PolicyFront::new(session.clone(), loaded.spec, front);
+        let openpi = match (&args.openpi_listen, &args.openpi_keymap) {
+            (Some(addr), Some(path)) => {
+                let keymap = vla_gateway::openpi::load_keymap(path)
+                    .with_context(|| format!("reading the openpi key map {}", path.display()))?;
+                let config = OpenpiConfig {
+                    executed_steps: args
+                        .openpi_executed_steps
+                        .unwrap_or(args.open_loop_steps.saturating_sub(1).max(1)),
+                    default_instruction: "Do the task".into(),
+                    first_seed: None,
+                };
+                let backend = OpenpiBackend::new(front.clone(), &keymap, config)?;
+                let listener = tokio::net::TcpListener::bind(addr)
+                    .await
+                    .with_context(|| format!("binding the openpi endpoint on {addr}"))?;
+                println!("openpi endpoint on ws://{}", listener.local_addr()?);
+                let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+                let task = tokio::spawn(vla_gateway::serve_openpi(
+                    listener,
+                    backend,
+                    keymap,
+                    async move {
+                        let _ = stopped.await;
+                    },
+                ));
+                Some((stop, task))
+            }
+            _ => None,
+        };
         let handle = vla_gateway::start(session, front, serve).await?;
         println!("gateway serving {}", handle.key());
         shutdown_signal().await;
         handle.stop().await;
+        if let Some((stop, task)) = openpi {
+            let _ = stop.send(());
+            task.await.context("the openpi endpoint task")??;
+        }
         Ok(ExitCode::SUCCESS)
     })
 }
