@@ -80,6 +80,7 @@ def describe(out):
         "finite": bool(np.isfinite(actions).all()),
         "actions": actions.tolist(),
         "keys": sorted(out.keys()),
+        "server_infer_ms": out.get("server_timing", {}).get("infer_ms"),
     }
 
 
