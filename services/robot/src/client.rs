@@ -56,7 +56,8 @@ pub struct ClientConfig {
     /// Deadline budget of one replan, sent as the request's `timeout_ms`; the client waits this
     /// long plus [`ClientConfig::network_margin`].
     pub timeout: Duration,
-    /// Extra wait beyond `timeout` for the reply to travel back.
+    /// Extra wait beyond `timeout` for the gateway's pre- and post-processing (image chain,
+    /// prompt, normalization: outside the router's deadline) and the reply's way back.
     pub network_margin: Duration,
     /// Noise seeds of the replans.
     pub noise: NoiseSeeds,
@@ -69,7 +70,7 @@ pub struct ClientConfig {
 }
 
 impl ClientConfig {
-    /// Fleet `default`, a 10 s replan budget, 2 s margin, mesh-chosen noise, gateway options,
+    /// Fleet `default`, a 10 s replan budget, 5 s margin, mesh-chosen noise, gateway options,
     /// frames verified.
     pub fn new(model: impl Into<String>, robot_id: impl Into<String>) -> Self {
         Self {
@@ -77,7 +78,7 @@ impl ClientConfig {
             model: model.into(),
             robot_id: robot_id.into(),
             timeout: Duration::from_secs(10),
-            network_margin: Duration::from_secs(2),
+            network_margin: Duration::from_secs(5),
             noise: NoiseSeeds::Mesh,
             options: None,
             verify_frames: true,
