@@ -214,18 +214,11 @@ fn decode_encoded(what: &str, bytes: &[u8]) -> Result<RgbImage> {
 /// frames.
 pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>> {
     let mut out = Vec::new();
-    let encoder = image::codecs::png::PngEncoder::new(&mut out);
-    image::ImageEncoder::write_image(
-        encoder,
-        &img.data,
-        img.width,
-        img.height,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| PolicyError::ImageFormat {
-        what: "png encoder".into(),
-        reason: e.to_string(),
-    })?;
+    write_rgb8(
+        image::codecs::png::PngEncoder::new(&mut out),
+        img,
+        "png encoder",
+    )?;
     Ok(out)
 }
 
@@ -234,18 +227,23 @@ pub fn encode_jpeg(img: &RgbImage, quality: u8) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     let encoder =
         image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality.clamp(1, 100));
-    image::ImageEncoder::write_image(
-        encoder,
-        &img.data,
-        img.width,
-        img.height,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|e| PolicyError::ImageFormat {
-        what: "jpeg encoder".into(),
-        reason: e.to_string(),
-    })?;
+    write_rgb8(encoder, img, "jpeg encoder")?;
     Ok(out)
+}
+
+/// Writes `img` through any of the image crate's encoders.
+fn write_rgb8(encoder: impl image::ImageEncoder, img: &RgbImage, what: &str) -> Result<()> {
+    encoder
+        .write_image(
+            &img.data,
+            img.width,
+            img.height,
+            image::ExtendedColorType::Rgb8,
+        )
+        .map_err(|e| PolicyError::ImageFormat {
+            what: what.into(),
+            reason: e.to_string(),
+        })
 }
 
 /// `image_resizing_method` of the preprocessing config (`ImageResizingMethod`).
