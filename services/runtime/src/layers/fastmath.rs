@@ -174,6 +174,36 @@ multiversion! {
     }
 }
 
+multiversion! {
+    /// LayerNorm of one row in f32: mean, then the biased variance of `x − mean` (two passes,
+    /// 16 partial sums each), then `(x − mean) · rsqrt(var + eps) · weight + bias`.
+    fn layer_norm_row(out: &mut [f32], row: &[f32], weight: &[f32], bias: &[f32], eps: f32) {
+        const L: usize = 16;
+        let n = row.len() as f32;
+        let chunks = row.chunks_exact(L);
+        let tail = chunks.remainder();
+        let mut sums = [0.0f32; L];
+        for c in chunks.clone() {
+            for (s, &v) in sums.iter_mut().zip(c) {
+                *s += v;
+            }
+        }
+        let mean = (sums.iter().sum::<f32>() + tail.iter().sum::<f32>()) / n;
+        let mut squares = [0.0f32; L];
+        for c in chunks {
+            for (s, &v) in squares.iter_mut().zip(c) {
+                *s += (v - mean) * (v - mean);
+            }
+        }
+        let tail_squares: f32 = tail.iter().map(|&v| (v - mean) * (v - mean)).sum();
+        let var = (squares.iter().sum::<f32>() + tail_squares) / n;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (((y, &v), &w), &b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
+            *y = (v - mean) * inv * w + b;
+        }
+    }
+}
+
 /// GELU (tanh form) in place, split over the rayon pool.
 pub fn gelu_tanh(x: &mut [f32]) {
     x.par_chunks_mut(CHUNK).for_each(gelu_tanh_chunk);

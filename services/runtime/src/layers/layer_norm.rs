@@ -5,9 +5,16 @@
 //! rounding per row instead of one per element keeps the result at the reference's noise floor
 //! for any width. `eps` always comes from the config (`ln_eps`, `norm_eps`): the golden fixtures
 //! show that the ViT's 1e-6 versus the LLM's 1e-5 matters.
+//!
+//! A norm loaded for a bf16 model computes the same two passes in f32 over 16 lanes (see
+//! [`fastmath::layer_norm_row`]), as the reference's autocast keeps LayerNorm in f32: the
+//! scalar f64 loop was a few percent of a bf16 replan, and its extra precision sits far below
+//! the bf16 rounding of the products that read the result.
 
 use rayon::prelude::*;
 
+use super::fastmath;
+use crate::precision::Precision;
 use crate::weights::Weights;
 use crate::Result;
 
@@ -17,22 +24,35 @@ pub struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
     eps: f64,
+    precision: Precision,
 }
 
 impl LayerNorm {
-    /// Loads `weight` and `bias` `[dim]` from `vb`.
+    /// Loads `weight` and `bias` `[dim]` from `vb`, for the view's precision.
     pub fn load(vb: &Weights, dim: usize, eps: f64) -> Result<Self> {
         Ok(LayerNorm {
             weight: vb.get("weight", &[dim])?,
             bias: vb.get("bias", &[dim])?,
             eps,
+            precision: vb.precision(),
         })
     }
 
-    /// Builds a norm from values.
+    /// Builds an f32-path norm from values.
     pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, eps: f64) -> Self {
         assert_eq!(weight.len(), bias.len(), "weight and bias widths");
-        LayerNorm { weight, bias, eps }
+        LayerNorm {
+            weight,
+            bias,
+            eps,
+            precision: Precision::F32,
+        }
+    }
+
+    /// The same norm computed as for a model of `precision`.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
     }
 
     /// Normalised width.
@@ -51,6 +71,15 @@ impl LayerNorm {
     pub fn forward_into(&self, x: &[f32], out: &mut [f32]) {
         let dim = self.dim();
         if dim == 0 {
+            return;
+        }
+        if self.precision == Precision::Bf16 {
+            let eps = self.eps as f32;
+            out.par_chunks_exact_mut(dim)
+                .zip(x.par_chunks_exact(dim))
+                .for_each(|(out_row, row)| {
+                    fastmath::layer_norm_row(out_row, row, &self.weight, &self.bias, eps)
+                });
             return;
         }
         out.par_chunks_exact_mut(dim)
@@ -91,6 +120,29 @@ mod tests {
         // A constant row with eps 0 would divide by zero; with eps it maps to the bias.
         let norm = LayerNorm::from_parts(vec![1.0; 4], vec![0.25; 4], 1e-5);
         assert_eq!(norm.forward(&[5.0; 4]), vec![0.25; 4]);
+    }
+
+    #[test]
+    fn the_bf16_path_norm_matches_the_f64_one_to_f32_rounding() {
+        let dim = 1000;
+        let weight: Vec<f32> = (0..dim).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect();
+        let bias: Vec<f32> = (0..dim).map(|i| (i % 5) as f32 * 0.01 - 0.02).collect();
+        // Rows with a large mean and a small spread stress the two-pass variance.
+        let x: Vec<f32> = (0..3 * dim)
+            .map(|i| 40.0 * (i / dim) as f32 + ((i * 37) % 101) as f32 * 0.013)
+            .collect();
+        let exact = LayerNorm::from_parts(weight.clone(), bias.clone(), 1e-5);
+        let fast = exact.clone().with_precision(Precision::Bf16);
+        let (want, got) = (exact.forward(&x), fast.forward(&x));
+        let worst = want
+            .iter()
+            .zip(&got)
+            .map(|(w, g)| (w - g).abs() / (1.0 + w.abs()))
+            .fold(0.0f32, f32::max);
+        // f32's mean of rows near 80 with a spread near 0.4 is off by ~80·2⁻²⁴ per rounding,
+        // ~1e-5 of the spread: the f32 floor torch's own f32 LayerNorm has; bf16 is 4e-3.
+        assert!(worst < 5e-5, "worst relative difference {worst}");
+        assert_ne!(want, got, "the bf16 path takes its own code");
     }
 
     #[test]
