@@ -1,15 +1,20 @@
-//! Throughput of every available bf16 kernel against faer's f32 GEMM on Foundry-VLA-1.7B's Linear shapes.
+//! Throughput of every available bf16 kernel and of the packed f32 kernel against faer's f32 GEMM on
+//! Foundry-VLA-1.7B's Linear shapes.
 //!
 //! Run: `cargo run --release -p vla-kernels --example gemm_bench [-- --m 1,16,64 --kn 2048x6144,768x2304]`
 //!
-//! For each weight shape `k×n` and row count `m`, times `matmul_bf16` with each kernel and
+//! For each weight shape `k×n` and row count `m`, times `matmul_bf16` with each kernel, `matmul_f32`
+//! (where AVX-512F is present) and
 //! `faer::linalg::matmul::matmul` on the same f32 data (W viewed transposed, as `nn.Linear` computes
 //! `a · Wᵀ`), in the same process and thread pool, and prints GFLOP/s (2·m·n·k per product) and the ratio
 //! to faer. Each entry is the best of several runs within a ~0.4 s budget. Combinations estimated to
 //! need more than [`MAX_SECONDS_PER_RUN`] per product are skipped and say so.
 
 use std::time::Instant;
-use vla_kernels::{available_kernels, detection_report, matmul_bf16, KernelKind, PackedWeight};
+use vla_kernels::{
+    available_kernels, detection_report, f32_kernel_available, matmul_bf16, matmul_f32, KernelKind,
+    PackedF32, PackedWeight,
+};
 
 /// The model's Linear shapes, as (k = in features, n = out features).
 const SHAPES: [(usize, usize); 6] = [
@@ -50,7 +55,11 @@ fn main() {
             .collect()
     };
 
+    let packed_f32 = f32_kernel_available();
     print!("{:>12} {:>5} {:>10}", "k x n", "m", "faer f32");
+    if packed_f32 {
+        print!(" {:>22}", "f32 packed");
+    }
     for kind in &kinds {
         print!(" {:>22}", kind.as_str());
     }
@@ -76,6 +85,7 @@ fn main() {
                 std::process::exit(1);
             }
         };
+        let f32_packed = packed_f32.then(|| PackedF32::new(&w, n, k).expect("pack f32"));
         for &m in &rows {
             let flops = 2.0 * m as f64 * n as f64 * k as f64;
             let a = random(m * k);
@@ -106,6 +116,18 @@ fn main() {
                 m,
                 faer_rate.map_or("skipped".into(), |r| format!("{:.1}", r / 1e9))
             );
+            if let Some(p) = &f32_packed {
+                if flops / estimate(None) > MAX_SECONDS_PER_RUN {
+                    print!(" {:>22}", "skipped");
+                } else {
+                    let rate = flops
+                        / time(|| {
+                            matmul_f32(&a, m, p, &mut out, false).expect("f32 kernel");
+                        });
+                    let ratio = faer_rate.map_or(String::new(), |f| format!(" ({:.2}x)", rate / f));
+                    print!(" {:>22}", format!("{:.1}{ratio}", rate / 1e9));
+                }
+            }
             for (kind, p) in kinds.iter().zip(&packed) {
                 if flops / estimate(Some(*kind)) > MAX_SECONDS_PER_RUN {
                     print!(" {:>22}", "skipped");

@@ -66,4 +66,7 @@ pub enum KernelError {
         /// What detection found missing (CPU flag, OS permission, architecture).
         reason: String,
     },
+    /// The f32 kernel was called on a machine without AVX-512F.
+    #[error("the f32 kernel needs AVX-512F, which this machine lacks")]
+    F32Unavailable,
 }

@@ -66,9 +66,12 @@ mod driver;
 mod error;
 mod pack;
 mod portable;
+mod sgemm;
 
+pub use buffer::advise_huge_pages;
 pub use error::KernelError;
 pub use pack::PackedWeight;
+pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};
 
 /// A bf16 GEMM implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

@@ -1,10 +1,13 @@
-//! Linear layers: `y = x · Wᵀ + b`, with the product done by faer (f32) or a bf16 kernel.
+//! Linear layers: `y = x · Wᵀ + b`, with the product done in f32 or by a bf16 kernel.
 //!
 //! Shapes: `x` is `[rows, in]`, `W` is `[out, in]` (PyTorch's `nn.Linear` layout, as stored in
 //! the checkpoint), `b` is `[out]`, `y` is `[rows, out]`.
 //!
-//! - **f32** ([`Precision::F32`]): faer reads `W` transposed in place through strides, so
-//!   weights are used exactly as loaded.
+//! - **f32** ([`Precision::F32`]): where the CPU has AVX-512F, `W` is packed once at load into
+//!   a [`PackedF32`] and multiplied by [`vla_kernels::matmul_f32`] (one FMA chain per output
+//!   element, k in order; about 1.2–1.4× faer's rate on the model's shapes and 2.5–10× at the
+//!   flow head's few rows, `gemm_bench`); elsewhere faer reads `W` transposed in place through
+//!   strides. Either way the weights are the loaded values, unrounded.
 //! - **bf16** ([`Precision::Bf16`], spec foundry-vla.md §"Precision"): `W` is packed once at
 //!   load into a [`PackedWeight`] (2 bytes per weight; bf16 checkpoints are packed straight from
 //!   the mapping, f32 ones rounded to nearest even) and the product is
@@ -20,7 +23,7 @@ use std::sync::Arc;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use safetensors::Dtype;
-use vla_kernels::{matmul_bf16, PackedWeight};
+use vla_kernels::{f32_kernel_available, matmul_bf16, matmul_f32, PackedF32, PackedWeight};
 
 use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
@@ -94,10 +97,23 @@ pub fn matmul_transposed(
 /// How a Linear holds its weight.
 #[derive(Clone, Debug)]
 enum Weight {
-    /// `[out, in]` as loaded.
+    /// `[out, in]` as loaded (machines without AVX-512F).
     F32(Vec<f32>),
+    /// Packed once for the AVX-512F f32 kernel; shared by clones of the model.
+    F32Packed(Arc<PackedF32>),
     /// Packed once for a bf16 kernel; shared by clones of the model.
     Bf16(Arc<PackedWeight>),
+}
+
+impl Weight {
+    /// An f32 weight `[n × k]`, packed for the f32 kernel where it can run.
+    fn f32(w: Vec<f32>, n: usize, k: usize) -> std::result::Result<Self, vla_kernels::KernelError> {
+        if f32_kernel_available() && n > 0 && k > 0 {
+            Ok(Weight::F32Packed(Arc::new(PackedF32::new(&w, n, k)?)))
+        } else {
+            Ok(Weight::F32(w))
+        }
+    }
 }
 
 /// A fully connected layer with optional bias.
@@ -132,7 +148,15 @@ impl Linear {
         bias: bool,
     ) -> Result<Self> {
         let weight = match vb.precision() {
-            Precision::F32 => Weight::F32(vb.get("weight", shape)?),
+            Precision::F32 => {
+                let w = vb.get("weight", shape)?;
+                Weight::f32(w, out_features, in_features).map_err(|source| {
+                    RuntimeError::Kernel {
+                        key: vb.key("weight"),
+                        source,
+                    }
+                })?
+            }
             Precision::Bf16 => {
                 let kind = vb.kernel()?;
                 let key = vb.key("weight");
@@ -173,8 +197,10 @@ impl Linear {
         out_features: usize,
     ) -> Self {
         assert_eq!(weight.len(), in_features * out_features, "weight size");
+        let weight = Weight::f32(weight, out_features, in_features)
+            .unwrap_or_else(|e| panic!("Linear({in_features}→{out_features}): {e}"));
         Linear {
-            weight: Weight::F32(weight),
+            weight,
             bias,
             in_features,
             out_features,
@@ -191,6 +217,10 @@ impl Linear {
         let packed = match &self.weight {
             Weight::F32(w) => PackedWeight::from_f32(w, self.out_features, self.in_features, kind)
                 .map_err(kernel_err)?,
+            Weight::F32Packed(p) => {
+                PackedWeight::from_f32(&p.to_f32(), self.out_features, self.in_features, kind)
+                    .map_err(kernel_err)?
+            }
             Weight::Bf16(p) => {
                 PackedWeight::from_bf16(&p.to_bf16(), self.out_features, self.in_features, kind)
                     .map_err(kernel_err)?
@@ -215,7 +245,7 @@ impl Linear {
     /// The precision the product runs in.
     pub fn precision(&self) -> Precision {
         match self.weight {
-            Weight::F32(_) => Precision::F32,
+            Weight::F32(_) | Weight::F32Packed(_) => Precision::F32,
             Weight::Bf16(_) => Precision::Bf16,
         }
     }
@@ -223,7 +253,7 @@ impl Linear {
     /// The bf16 kernel the product runs on (`None` in f32).
     pub fn kernel(&self) -> Option<KernelKind> {
         match &self.weight {
-            Weight::F32(_) => None,
+            Weight::F32(_) | Weight::F32Packed(_) => None,
             Weight::Bf16(p) => Some(p.kind()),
         }
     }
@@ -232,6 +262,7 @@ impl Linear {
     pub fn bytes(&self) -> usize {
         let weight = match &self.weight {
             Weight::F32(w) => w.len() * 4,
+            Weight::F32Packed(p) => p.bytes(),
             Weight::Bf16(p) => p.bytes(),
         };
         weight + self.bias.as_ref().map_or(0, |b| b.len() * 4)
@@ -250,6 +281,14 @@ impl Linear {
         match &self.weight {
             Weight::F32(w) => {
                 matmul_transposed(x, rows, self.in_features, w, self.out_features, out, false)
+            }
+            Weight::F32Packed(packed) => {
+                if let Err(e) = matmul_f32(x, rows, packed, out, false) {
+                    // As for bf16 below: only a violated length contract gets here.
+                    debug_assert!(false, "f32 Linear({rows}×{}): {e}", self.in_features);
+                    out.fill(f32::NAN);
+                    return;
+                }
             }
             Weight::Bf16(packed) => {
                 if let Err(e) = matmul_bf16(x, rows, packed, out, false) {
