@@ -1,4 +1,4 @@
-//! Compute precision: the exact f32 path, or bf16 products over f32 everything-else.
+//! Compute precision: f32 throughout, or bf16 products over f32 everything-else.
 //!
 //! Owns [`Precision`] and the choice of bf16 kernel. In: a precision name (`"f32"`, `"bf16"`),
 //! the CPU (through `vla_kernels`' detection) and the optional `VLA_BF16_KERNEL` environment
@@ -11,10 +11,9 @@
 //! f32 stays f32 here: LayerNorm, softmax and the attention products, activation functions, the
 //! residual streams, the sampler state, embedding lookups and the time table. Linear outputs and
 //! biases stay f32 too (torch rounds them to bf16), so this path sits closer to the fp32
-//! reference than torch's own autocast does. The activations (GELU, SiLU) and the softmax are
-//! still f32 arithmetic in bf16, but use the vectorised forms of
-//! [`layers::fastmath`](crate::layers::fastmath) (within 1e-6 of `libm`'s) instead of the exact
-//! `libm` calls the f32 path keeps for bitwise parity. `F32` is the default everywhere.
+//! reference than torch's own autocast does. Both precisions compute the activations (GELU,
+//! SiLU), the softmax and LayerNorm the same way, in f32 with the vectorised forms of
+//! [`layers::fastmath`](crate::layers::fastmath). `F32` is the default everywhere.
 //!
 //! The kernel is detected once per process: the best available one (AMX, then AVX-512 BF16, then
 //! portable), or the one `VLA_BF16_KERNEL` names (`amx`, `avx512_bf16`, `portable`). A test that

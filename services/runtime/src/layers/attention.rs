@@ -13,16 +13,14 @@
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
 //! projection output is read in place. The products run on faer in f32 in both precisions
 //! (bf16 operands here moved the tiny golden sets' bf16 actions past the reference's own
-//! autocast drift for a few percent of a replan). The softmax uses `libm::expf` in f32, for the
-//! reason given in [`activation`](super::activation), and the vectorised one of
-//! [`fastmath`](super::fastmath) for a bf16 model. Each (segment, head) pair runs as one rayon
+//! autocast drift for a few percent of a replan), and the softmax is the vectorised one of
+//! [`fastmath`](super::fastmath) in both. Each (segment, head) pair runs as one rayon
 //! task; the score matrix of one pair is the only thing materialised.
 
 use rayon::prelude::*;
 
 use super::fastmath;
 use super::linear::matmul_transposed;
-use crate::precision::Precision;
 
 /// Which keys a query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -58,8 +56,6 @@ pub struct Segment {
 }
 
 /// Attention for every segment and head; returns `[Σ q_len, heads·head_dim]` in segment order.
-/// `precision` is the model's: [`Precision::Bf16`] takes the vectorised softmax of
-/// [`fastmath`], [`Precision::F32`] the exact `libm` one.
 #[allow(clippy::too_many_arguments)]
 pub fn attention(
     q: RowView,
@@ -69,7 +65,6 @@ pub fn attention(
     heads: usize,
     head_dim: usize,
     mask: AttentionMask,
-    precision: Precision,
 ) -> Vec<f32> {
     let width = heads * head_dim;
     let total_q: usize = segments.iter().map(|s| s.q_len).sum();
@@ -79,7 +74,7 @@ pub fn attention(
         .collect();
     let results: Vec<Vec<f32>> = tasks
         .par_iter()
-        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask, precision))
+        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask))
         .collect();
     let mut out = vec![0.0; total_q * width];
     let mut row_base = Vec::with_capacity(segments.len());
@@ -116,7 +111,6 @@ fn head_attention(
     head_dim: usize,
     scale: f32,
     mask: AttentionMask,
-    precision: Precision,
 ) -> Vec<f32> {
     let (lq, lk) = (seg.q_len, seg.k_len);
     let col = head * head_dim;
@@ -130,10 +124,7 @@ fn head_attention(
             AttentionMask::Bidirectional => lk,
             AttentionMask::Causal => (lk + i + 1).saturating_sub(lq).min(lk),
         };
-        match precision {
-            Precision::F32 => softmax_prefix(row, visible, scale),
-            Precision::Bf16 => fastmath::softmax_prefix(row, visible, scale),
-        }
+        fastmath::softmax_prefix(row, visible, scale);
     }
     // out = P · V, computed as P · (Vᵀ)ᵀ so the one product routine serves both.
     let mut vt = vec![0.0; head_dim * lk];
@@ -145,28 +136,6 @@ fn head_attention(
     let mut out = vec![0.0; lq * head_dim];
     matmul_transposed(&scores, lq, lk, &vt, head_dim, &mut out, false);
     out
-}
-
-/// Softmax of `scale · row[..visible]`; the masked tail becomes exactly zero.
-fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
-    let (live, masked) = row.split_at_mut(visible);
-    masked.fill(0.0);
-    if live.is_empty() {
-        return;
-    }
-    for x in live.iter_mut() {
-        *x *= scale;
-    }
-    let max = live.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0f64;
-    for x in live.iter_mut() {
-        *x = libm::expf(*x - max);
-        sum += *x as f64;
-    }
-    let inv = (1.0 / sum) as f32;
-    for x in live.iter_mut() {
-        *x *= inv;
-    }
 }
 
 #[cfg(test)]
@@ -238,16 +207,7 @@ mod tests {
                 k_start: 0,
                 k_len: lk,
             };
-            let got = attention(
-                plain(&q, d),
-                plain(&k, d),
-                plain(&v, d),
-                &[seg],
-                1,
-                d,
-                mask,
-                Precision::F32,
-            );
+            let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
             let want = slow(&q, &k, &v, lq, lk, d, causal);
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() < 1e-5, "lq={lq} causal={causal}: {g} vs {w}");
@@ -289,7 +249,6 @@ mod tests {
             heads,
             d,
             AttentionMask::Causal,
-            Precision::F32,
         );
         for seg in segs {
             let alone_rows = &qkv[seg.q_start * 3 * width..(seg.q_start + seg.q_len) * 3 * width];
@@ -312,7 +271,6 @@ mod tests {
                 heads,
                 d,
                 AttentionMask::Causal,
-                Precision::F32,
             );
             assert_eq!(
                 &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],

@@ -1,12 +1,17 @@
-//! Vectorised f32 transcendentals for the bf16 path: exp, tanh-GELU, erf-GELU, SiLU/SwiGLU and
-//! the attention softmax.
+//! Elementwise math of both precisions, vectorised: exp, tanh-GELU (the Foundry ViT), erf-GELU
+//! (VAT), SiLU/SwiGLU, the attention softmax and LayerNorm's row statistics.
 //!
-//! In: f32 slices, modified in place (or written to an output slice). Out: the same functions as
-//! [`activation`](super::activation) and the exact softmax, to below 1e-6 absolute (exp and tanh
-//! to ~1 ulp; erf by Abramowitz & Stegun 7.1.26, |error| ≤ 1.5e-7 plus f32 rounding). That is four orders of
-//! magnitude below the bf16 rounding (2⁻⁸ relative) of the products these values feed, and the
-//! reference's autocast computes the same activations on bf16 tensors; the exact f32 path keeps
-//! `libm`, whose results the golden fixtures pin bit for bit.
+//! - GELU, tanh form: `0.5·x·(1 + tanh(√(2/π)·(x + 0.044715·x³)))`; exact form:
+//!   `0.5·x·(1 + erf(x/√2))`.
+//! - SwiGLU: `silu(gate) ⊙ value`, where the gate is the **first** half of the fused `w12` output
+//!   (vla_foundry's chunk order).
+//!
+//! Accuracy: exp and tanh to ~1 ulp; erf by Abramowitz & Stegun 7.1.26, |error| ≤ 1.5e-7 plus
+//! f32 rounding; below 1e-6 absolute on every activation (the tests check against f64). That is
+//! the accuracy of the SIMD routines torch's own CPU kernels use, two orders of magnitude inside
+//! the golden fixtures' f32 tolerance and four below the bf16 rounding (2⁻⁸ relative) of the
+//! products these values feed. They replaced `libm`'s scalar calls, which were a third of an f32
+//! vision pass (`expm1f`/`tanhf`/`expf` in the profile) and most of a bf16 one.
 //!
 //! Every function is branch-free per element, so LLVM vectorises the loops; each loop is compiled
 //! twice, for AVX-512 and for the baseline target, and the AVX-512 copy is chosen at run time

@@ -1,20 +1,15 @@
 //! LayerNorm over the last dimension: `y = (x − mean(x)) / sqrt(var(x) + eps) · γ + β`.
 //!
 //! Shapes: `x` is `[rows, dim]`; `γ`, `β` are `[dim]`. The variance is the biased one (divide by
-//! `dim`), as torch computes it. Mean and variance are accumulated in f64 with two passes: one
-//! rounding per row instead of one per element keeps the result at the reference's noise floor
-//! for any width. `eps` always comes from the config (`ln_eps`, `norm_eps`): the golden fixtures
-//! show that the ViT's 1e-6 versus the LLM's 1e-5 matters.
-//!
-//! A norm loaded for a bf16 model computes the same two passes in f32 over 16 lanes (see
-//! [`fastmath::layer_norm_row`]), as the reference's autocast keeps LayerNorm in f32: the
-//! scalar f64 loop was a few percent of a bf16 replan, and its extra precision sits far below
-//! the bf16 rounding of the products that read the result.
+//! `dim`), as torch computes it, from two passes in f32 over 16 lanes (mean, then the squares of
+//! `x − mean`; see [`fastmath::layer_norm_row`]), as torch's own f32 LayerNorm does; the
+//! reference's autocast keeps LayerNorm in f32 too. `eps` always comes from the config
+//! (`ln_eps`, `norm_eps`): the golden fixtures show that the ViT's 1e-6 versus the LLM's 1e-5
+//! matters.
 
 use rayon::prelude::*;
 
 use super::fastmath;
-use crate::precision::Precision;
 use crate::weights::Weights;
 use crate::Result;
 
@@ -23,36 +18,27 @@ use crate::Result;
 pub struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
-    eps: f64,
-    precision: Precision,
+    eps: f32,
 }
 
 impl LayerNorm {
-    /// Loads `weight` and `bias` `[dim]` from `vb`, for the view's precision.
+    /// Loads `weight` and `bias` `[dim]` from `vb`.
     pub fn load(vb: &Weights, dim: usize, eps: f64) -> Result<Self> {
         Ok(LayerNorm {
             weight: vb.get("weight", &[dim])?,
             bias: vb.get("bias", &[dim])?,
-            eps,
-            precision: vb.precision(),
+            eps: eps as f32,
         })
     }
 
-    /// Builds an f32-path norm from values.
+    /// Builds a norm from values.
     pub fn from_parts(weight: Vec<f32>, bias: Vec<f32>, eps: f64) -> Self {
         assert_eq!(weight.len(), bias.len(), "weight and bias widths");
         LayerNorm {
             weight,
             bias,
-            eps,
-            precision: Precision::F32,
+            eps: eps as f32,
         }
-    }
-
-    /// The same norm computed as for a model of `precision`.
-    pub fn with_precision(mut self, precision: Precision) -> Self {
-        self.precision = precision;
-        self
     }
 
     /// Normalised width.
@@ -73,32 +59,10 @@ impl LayerNorm {
         if dim == 0 {
             return;
         }
-        if self.precision == Precision::Bf16 {
-            let eps = self.eps as f32;
-            out.par_chunks_exact_mut(dim)
-                .zip(x.par_chunks_exact(dim))
-                .for_each(|(out_row, row)| {
-                    fastmath::layer_norm_row(out_row, row, &self.weight, &self.bias, eps)
-                });
-            return;
-        }
         out.par_chunks_exact_mut(dim)
             .zip(x.par_chunks_exact(dim))
             .for_each(|(out_row, row)| {
-                let mean = row.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
-                let var = row
-                    .iter()
-                    .map(|&v| {
-                        let d = v as f64 - mean;
-                        d * d
-                    })
-                    .sum::<f64>()
-                    / dim as f64;
-                let inv = 1.0 / (var + self.eps).sqrt();
-                for (i, (y, &v)) in out_row.iter_mut().zip(row).enumerate() {
-                    let normed = ((v as f64 - mean) * inv) as f32;
-                    *y = normed * self.weight[i] + self.bias[i];
-                }
+                fastmath::layer_norm_row(out_row, row, &self.weight, &self.bias, self.eps)
             });
     }
 }
@@ -122,8 +86,26 @@ mod tests {
         assert_eq!(norm.forward(&[5.0; 4]), vec![0.25; 4]);
     }
 
+    /// The definition in f64.
+    fn reference(x: &[f32], weight: &[f32], bias: &[f32], eps: f64) -> Vec<f32> {
+        let dim = weight.len();
+        x.chunks_exact(dim)
+            .flat_map(|row| {
+                let mean = row.iter().map(|&v| v as f64).sum::<f64>() / dim as f64;
+                let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / dim as f64;
+                let inv = 1.0 / (var + eps).sqrt();
+                row.iter()
+                    .enumerate()
+                    .map(move |(i, &v)| {
+                        ((v as f64 - mean) * inv * weight[i] as f64 + bias[i] as f64) as f32
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect()
+    }
+
     #[test]
-    fn the_bf16_path_norm_matches_the_f64_one_to_f32_rounding() {
+    fn matches_the_f64_definition_to_f32_rounding() {
         let dim = 1000;
         let weight: Vec<f32> = (0..dim).map(|i| 0.5 + (i % 7) as f32 * 0.1).collect();
         let bias: Vec<f32> = (0..dim).map(|i| (i % 5) as f32 * 0.01 - 0.02).collect();
@@ -131,18 +113,16 @@ mod tests {
         let x: Vec<f32> = (0..3 * dim)
             .map(|i| 40.0 * (i / dim) as f32 + ((i * 37) % 101) as f32 * 0.013)
             .collect();
-        let exact = LayerNorm::from_parts(weight.clone(), bias.clone(), 1e-5);
-        let fast = exact.clone().with_precision(Precision::Bf16);
-        let (want, got) = (exact.forward(&x), fast.forward(&x));
+        let got = LayerNorm::from_parts(weight.clone(), bias.clone(), 1e-5).forward(&x);
+        let want = reference(&x, &weight, &bias, 1e-5);
         let worst = want
             .iter()
             .zip(&got)
             .map(|(w, g)| (w - g).abs() / (1.0 + w.abs()))
             .fold(0.0f32, f32::max);
         // f32's mean of rows near 80 with a spread near 0.4 is off by ~80·2⁻²⁴ per rounding,
-        // ~1e-5 of the spread: the f32 floor torch's own f32 LayerNorm has; bf16 is 4e-3.
+        // ~1e-5 of the spread: the f32 floor torch's own f32 LayerNorm has.
         assert!(worst < 5e-5, "worst relative difference {worst}");
-        assert_ne!(want, got, "the bf16 path takes its own code");
     }
 
     #[test]

@@ -4,10 +4,9 @@
 //! layer's module doc gives its formula and shapes. Layers are plain structs loaded from a
 //! [`Weights`](crate::weights::Weights) view with the checkpoint's own names, and their forward
 //! passes take `&self`. [`Linear`] (and the patch embedding built on it) runs in the precision
-//! of the view it was loaded from; everything else here is f32 in both precisions; in bf16 the activations and the
-//! attention softmax use the vectorised [`fastmath`] forms instead of `libm`.
+//! of the view it was loaded from; everything else here is f32 in both precisions, with the
+//! transcendentals of the activations and the attention softmax from the vectorised [`fastmath`].
 
-pub mod activation;
 pub mod attention;
 pub mod embedding;
 pub mod fastmath;

@@ -13,7 +13,7 @@
 //! rows alone; keys and values still cover the whole sequence.
 
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
-use crate::layers::{activation, fastmath};
+use crate::layers::fastmath;
 use crate::layers::{LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
@@ -224,7 +224,6 @@ impl Transformer {
             self.cfg.heads,
             self.cfg.head_dim(),
             mask,
-            block.in_proj.precision(),
         );
         let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
         let mut y = block.out_proj.forward(&attn, q_rows);
@@ -252,10 +251,7 @@ impl Transformer {
             &scratch.fused[..q_rows * 2 * f],
             Scratch::sized(&mut scratch.gated, q_rows * f),
         );
-        match block.w12.precision() {
-            Precision::F32 => activation::swiglu_into(fused, f, gated),
-            Precision::Bf16 => fastmath::swiglu_into(fused, f, gated),
-        }
+        fastmath::swiglu_into(fused, f, gated);
         let mlp = Scratch::sized(&mut scratch.mlp, n);
         block
             .w3

@@ -13,10 +13,10 @@
 //! one bias-free Linear from `dim · f²` to the LLM width after a factor-`f` pixel shuffle.
 
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::fastmath;
 use crate::layers::patch_embed::PatchEmbed;
 use crate::layers::pixel_shuffle::pixel_shuffle;
 use crate::layers::resize::bilinear_resize;
-use crate::layers::{activation, fastmath};
 use crate::layers::{LayerNorm, Linear};
 use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
@@ -81,7 +81,6 @@ impl VitBlock {
             cfg.heads,
             d / cfg.heads,
             AttentionMask::Bidirectional,
-            self.qkv.precision(),
         );
         let projected = sized(&mut scratch.out, rows * d);
         self.out_proj.forward_into(&attn, rows, projected);
@@ -94,10 +93,7 @@ impl VitBlock {
         let hidden = sized(&mut scratch.hidden, rows * cfg.mlp_dim);
         self.fc1
             .forward_into(&scratch.normed[..rows * d], rows, hidden);
-        match self.fc1.precision() {
-            Precision::F32 => activation::gelu_tanh(hidden),
-            Precision::Bf16 => fastmath::gelu_tanh(hidden),
-        }
+        fastmath::gelu_tanh(hidden);
         let projected = sized(&mut scratch.out, rows * d);
         self.fc2
             .forward_into(&scratch.hidden[..rows * cfg.mlp_dim], rows, projected);

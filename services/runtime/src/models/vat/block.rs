@@ -19,9 +19,8 @@
 //! row-independent, the folded rows are bitwise the ones the MLP gives per request.
 
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
-use crate::layers::{activation, fastmath};
+use crate::layers::fastmath;
 use crate::layers::{LayerNorm, Linear};
-use crate::precision::Precision;
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::Result;
@@ -45,7 +44,7 @@ impl Mlp {
 
     fn forward(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let mut h = self.fc1.forward(x, rows);
-        gelu_erf(&mut h, self.fc1.precision());
+        fastmath::gelu_erf(&mut h);
         self.fc2.forward(&h, rows)
     }
 }
@@ -69,7 +68,7 @@ impl Film {
 
     fn mlp(fc1: &Linear, fc2: &Linear, task_emb: &[f32], rows: usize) -> Vec<f32> {
         let mut h = fc1.forward(task_emb, rows);
-        gelu_erf(&mut h, fc1.precision());
+        fastmath::gelu_erf(&mut h);
         fc2.forward(&h, rows)
     }
 
@@ -216,7 +215,6 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
-            self.qkv_non_act.precision(),
         );
         let vis_attn = self.proj_non_act.forward(&vis_attn, vis_rows);
 
@@ -238,7 +236,6 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
-            self.qkv_non_act.precision(),
         );
         let act_attn = self.proj_act.forward(&act_attn, act_rows);
         record(&mut trace, |t| {
@@ -270,14 +267,6 @@ fn view(data: &[f32], stride: usize, offset: usize) -> RowView<'_> {
         data,
         stride,
         offset,
-    }
-}
-
-/// Exact erf GELU in f32, the vectorised one in bf16.
-fn gelu_erf(x: &mut [f32], precision: Precision) {
-    match precision {
-        Precision::F32 => activation::gelu_erf(x),
-        Precision::Bf16 => fastmath::gelu_erf(x),
     }
 }
 
