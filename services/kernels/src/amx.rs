@@ -20,7 +20,8 @@
 //!   and `out` (row stride `n·4`, allocator alignment) gives no such guarantee. Edges need no special
 //!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
 //!   clips to `m × n`.
-//! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles, so the two A tiles of a row pair over one
+//! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the whole depth for a single row pair,
+//!   which reuses nothing), so the two A tiles of a row pair over one
 //!   block (16 KiB) stay in L1 while the B strips of the column block stream from L2; columns in blocks
 //!   of [`NC_STRIPS`] strips (B block 256 KiB, accumulators up to 1 MiB for [`Amx::MC`] rows, both
 //!   L2-resident). The first `k` block starts from zeroed tiles unless accumulating. Tile operand loads
@@ -190,6 +191,12 @@ unsafe fn compute_block(
         asm!("ldtilecfg [{c}]", c = in(reg) &cfg as *const TileConfig, options(nostack, preserves_flags, readonly))
     };
 
+    // One row pair (m ≤ 32: the flow head at batch 1, the LLM's last-token layer) reads every B
+    // tile exactly once: there is no reuse for k blocking to keep in cache, so each strip pair
+    // runs over the whole depth with C in its tiles. B then streams sequentially (a pair of
+    // strips is one contiguous run) instead of jumping to another strip every 8 KiB, and C is
+    // loaded and stored once instead of once per k block.
+    let kc_tiles = if row_tiles <= 2 { k_tiles } else { KC_TILES };
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         let block = AccumBlock {
@@ -200,14 +207,12 @@ unsafe fn compute_block(
             // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
             unsafe { block.load_from(out, w.n(), rows, nb) };
         }
-        for kb in (0..k_tiles).step_by(KC_TILES) {
-            let kcount = KC_TILES.min(k_tiles - kb);
+        for kb in (0..k_tiles).step_by(kc_tiles) {
+            let kcount = kc_tiles.min(k_tiles - kb);
             let load = accumulate || kb > 0;
-            let mut ahead = Prefetch::next_block(w, k_tiles, kb, nb, ne, s1, row_tiles);
             for ti in (0..row_tiles).step_by(2) {
                 let two_rows = ti + 1 < row_tiles;
                 for sj in (nb..ne).step_by(2) {
-                    ahead.issue();
                     let two_cols = sj + 1 < ne;
                     // The second tile of a pair may lie past the data when that tile is absent; such
                     // pointers are formed with wrapping_add and never dereferenced.
@@ -246,91 +251,6 @@ unsafe fn compute_block(
     // SAFETY: releases the tile state configured above; no tile is used after this.
     unsafe { asm!("tilerelease", options(nostack, preserves_flags, nomem)) };
     give_back(Slot::Accum, accum);
-}
-
-/// Software prefetch of the weight block the kernel reads after the current one.
-///
-/// The B block of one (k block, column block) comes from memory during the first row pair's sweep
-/// and from L2 for the others, so without help the memory stream is a burst at the start of each
-/// block that the tile loads wait on. Spreading `PREFETCHT1`s for the *next* block's B over every
-/// micro-kernel call of the current one keeps the stream going under the compute; at one row pair
-/// (the flow head at batch 1) it puts the next block's misses in flight while this one computes.
-struct Prefetch {
-    /// Next block: first strip, strips, first k-tile and k-tiles per strip.
-    strip0: usize,
-    strips: usize,
-    k0: usize,
-    kcount: usize,
-    /// Line pairs issued so far and pairs per call.
-    done: usize,
-    per_call: usize,
-    base: *const u8,
-    k_tiles: usize,
-}
-
-/// Cache lines in one tile.
-const TILE_LINES: usize = TILE_BYTES / 64;
-/// One prefetch per 128 bytes: the L2's spatial prefetcher completes the other line of each pair.
-const LINES_PER_PREFETCH: usize = 2;
-
-impl Prefetch {
-    /// The block after (k block `kb`, strips `nb..ne`) in the kernel's order (the next k block, else
-    /// the next column block's first), spread over the current block's micro-kernel calls.
-    fn next_block(
-        w: &PackedWeight,
-        k_tiles: usize,
-        kb: usize,
-        nb: usize,
-        ne: usize,
-        s1: usize,
-        row_tiles: usize,
-    ) -> Self {
-        let (strip0, strips, k0) = if row_tiles <= 2 {
-            // One row pair reads each B tile once, straight from memory: there is no L2-served
-            // sweep to hide the stream under, and the hardware prefetchers follow the tile loads
-            // as well as software would (issuing them halved the rate at m = 15).
-            (0, 0, 0)
-        } else if kb + KC_TILES < k_tiles {
-            (nb, ne - nb, kb + KC_TILES)
-        } else if ne < s1 {
-            (ne, NC_STRIPS.min(s1 - ne), 0)
-        } else {
-            (0, 0, 0)
-        };
-        let kcount = KC_TILES.min(k_tiles - k0);
-        let calls = row_tiles.div_ceil(2) * (ne - nb).div_ceil(2);
-        let lines = strips * kcount * TILE_LINES / LINES_PER_PREFETCH;
-        Prefetch {
-            strip0,
-            strips,
-            k0,
-            kcount,
-            done: 0,
-            per_call: lines.div_ceil(calls.max(1)),
-            base: w.data().as_ptr().cast(),
-            k_tiles,
-        }
-    }
-
-    /// Issues the next `per_call` line pairs of the block, strip by strip.
-    #[inline(always)]
-    fn issue(&mut self) {
-        let pairs_per_strip = self.kcount * TILE_LINES / LINES_PER_PREFETCH;
-        let end = (self.done + self.per_call).min(self.strips * pairs_per_strip);
-        for pair in self.done..end {
-            let (strip, at) = (self.strip0 + pair / pairs_per_strip, pair % pairs_per_strip);
-            let offset =
-                (strip * self.k_tiles + self.k0) * TILE_BYTES + at * 64 * LINES_PER_PREFETCH;
-            // SAFETY: `strip < strips()` and `k0 + kcount <= k_tiles`, so the line lies inside the
-            // packed data; a prefetch never faults and changes no state visible to the program.
-            unsafe {
-                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
-                    self.base.add(offset).cast(),
-                )
-            };
-        }
-        self.done = end;
-    }
 }
 
 /// The C tiles of one column block: tile (row tile i, strip j) is 16×16 f32 at `(i·strips + j)·1 KiB`.
