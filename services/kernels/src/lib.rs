@@ -68,7 +68,6 @@ mod pack;
 mod portable;
 mod sgemm;
 
-pub use buffer::advise_huge_pages;
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};

@@ -136,7 +136,7 @@ impl PackedWeight {
             .checked_mul(2)
             .filter(|b| *b <= isize::MAX as usize)
             .ok_or_else(too_big)?;
-        let mut data = AlignedBuf::zeroed_weights(bytes);
+        let mut data = AlignedBuf::zeroed(bytes);
         data.as_u16_mut()[..total]
             .par_chunks_mut(strip_len)
             .enumerate()

@@ -92,7 +92,7 @@ impl PackedF32 {
             });
         }
         let strip_len = k * NR;
-        let mut data = AlignedBuf::zeroed_weights(n.div_ceil(NR) * strip_len * 4);
+        let mut data = AlignedBuf::zeroed(n.div_ceil(NR) * strip_len * 4);
         data.as_f32_mut()
             .par_chunks_mut(strip_len)
             .enumerate()

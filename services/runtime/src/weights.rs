@@ -316,13 +316,20 @@ fn borrow_bf16(bytes: &[u8]) -> Option<&[bf16]> {
     (head.is_empty() && tail.is_empty()).then_some(mid)
 }
 
-/// Weights are read once and then streamed from memory by every forward pass, so the values
-/// go into memory advised to use huge pages before it is first written (see
-/// [`vla_kernels::advise_huge_pages`]).
 fn to_f32(key: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
-    let width = match dtype {
-        Dtype::F32 => 4,
-        Dtype::BF16 | Dtype::F16 => 2,
+    let out = match dtype {
+        Dtype::F32 => bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::BF16 => bytes
+            .chunks_exact(2)
+            .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::F16 => bytes
+            .chunks_exact(2)
+            .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
         other => {
             return Err(RuntimeError::UnsupportedDtype {
                 key: key.to_owned(),
@@ -330,25 +337,6 @@ fn to_f32(key: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
             })
         }
     };
-    let mut out = Vec::with_capacity(bytes.len() / width);
-    vla_kernels::advise_huge_pages(out.spare_capacity_mut());
-    match dtype {
-        Dtype::F32 => out.extend(
-            bytes
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
-        ),
-        Dtype::BF16 => out.extend(
-            bytes
-                .chunks_exact(2)
-                .map(|c| bf16::from_le_bytes([c[0], c[1]]).to_f32()),
-        ),
-        _ => out.extend(
-            bytes
-                .chunks_exact(2)
-                .map(|c| f16::from_le_bytes([c[0], c[1]]).to_f32()),
-        ),
-    }
     Ok(out)
 }
 
