@@ -63,6 +63,8 @@ services:
       - foundry-vla=/models/foundry-vla
       - --zenoh-config
       - /etc/vla-mesh/zenoh/member.json5
+      - --mode
+      - peer
       - --connect
       - tcp/zenohd:7447
       - --metrics-listen

@@ -267,6 +267,9 @@ fn every_shipped_promql_expression_returns_data_from_a_real_prometheus_scraping_
         "4".into(),
         "--max-queue-delay-ms".into(),
         "5".into(),
+        // member.json5 makes a process a client; the router is the hub's one peer.
+        "--mode".into(),
+        "peer".into(),
     ];
     let mut members = vec![start_member("router", member(router_args), &dir)];
     for (stage, model) in [

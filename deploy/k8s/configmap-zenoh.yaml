@@ -23,7 +23,7 @@ data:
     }
   member.json5: |
     {
-      // Workers run with --mode client, the router as the hub's one peer (see
+      // Workers are clients (this mode), the router the hub's one peer with --mode peer (see
       // deploy/zenoh/member.json5 for why).
       mode: "client",
       connect: {

@@ -66,6 +66,8 @@ spec:
             - "5"
             - --zenoh-config
             - /etc/vla-mesh/zenoh/member.json5
+            - --mode
+            - peer
             - --metrics-listen
             - "0.0.0.0:9400"
           ports:

@@ -231,7 +231,7 @@ pub fn compose_agrees_with_prometheus_and_grafana() {
         assert_eq!(flag(&args, "--connect"), Some("tcp/zenohd:7447"), "{name}");
         // Workers are clients of the hub, the router its one peer (member.json5 says why).
         let want = if name == "router" {
-            None
+            Some("peer")
         } else {
             Some("client")
         };
@@ -454,6 +454,11 @@ pub fn k8s_manifests_agree() {
             "{name}: no metrics Service selecting it"
         );
         if stage == "router" {
+            assert_eq!(
+                flag(&args, "--mode"),
+                Some("peer"),
+                "{name}: the router is the hub's one peer"
+            );
             for spec in args.iter().skip(1).zip(args.iter().skip(2)) {
                 if spec.0 == "--model" {
                     router_models.insert(spec.1.split('=').next().unwrap_or_default().to_owned());

@@ -30,10 +30,11 @@ pub struct MeshArgs {
     /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7448.
     #[arg(long = "listen", value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// Zenoh mode: peer, client or router.
-    #[arg(long, default_value = "peer")]
-    pub mode: String,
-    /// A zenoh JSON5 configuration file; the flags above override it.
+    /// Zenoh mode: peer, client or router. Default: the --zenoh-config file's mode when it
+    /// states one, else peer (client for robots).
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// A zenoh JSON5 configuration file; the flags given override it.
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
 }
@@ -63,11 +64,19 @@ impl MeshArgs {
                 .insert_json5(key, &value)
                 .map_err(|e| anyhow!("zenoh config {key} = {value}: {e}"))
         };
-        let mode = if role == Role::Client && self.mode == "peer" {
-            "client"
-        } else {
-            self.mode.as_str()
+        let file_mode = || {
+            self.zenoh_config.as_ref()?;
+            serde_json::from_str::<String>(&config.get_json("mode").ok()?).ok()
         };
+        let mode = self.mode.clone().or_else(file_mode).unwrap_or_else(|| {
+            if role == Role::Client {
+                "client"
+            } else {
+                "peer"
+            }
+            .to_owned()
+        });
+        let mode = mode.as_str();
         if !["peer", "client", "router"].contains(&mode) {
             return Err(anyhow!(
                 "--mode must be peer, client or router, got `{mode}`"
@@ -176,4 +185,82 @@ pub fn parse_listen(text: &str) -> Result<SocketAddr, String> {
         .map_err(|e| format!("`{text}` is not HOST:PORT: {e}"))?
         .next()
         .ok_or_else(|| format!("`{text}` resolves to no address"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mode_of(config: &zenoh::Config) -> String {
+        serde_json::from_str(&config.get_json("mode").expect("mode is set")).expect("a string")
+    }
+
+    /// Writes `json5` to a file of its own under the temp folder.
+    fn config_file(name: &str, json5: &str) -> PathBuf {
+        let path =
+            std::env::temp_dir().join(format!("vla-mesh-{}-{name}.json5", std::process::id()));
+        std::fs::write(&path, json5).expect("write the config file");
+        path
+    }
+
+    #[test]
+    fn without_flag_or_file_processes_are_peers_and_robots_clients() {
+        let args = MeshArgs::default();
+        assert_eq!(mode_of(&args.zenoh_config(Role::Member).unwrap()), "peer");
+        assert_eq!(mode_of(&args.zenoh_config(Role::Hub).unwrap()), "peer");
+        assert_eq!(mode_of(&args.zenoh_config(Role::Client).unwrap()), "client");
+    }
+
+    #[test]
+    fn a_config_files_mode_stands_unless_the_flag_is_given() {
+        let path = config_file(
+            "client-mode",
+            r#"{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] } }"#,
+        );
+        let from_file = MeshArgs {
+            zenoh_config: Some(path.clone()),
+            ..MeshArgs::default()
+        };
+        assert_eq!(
+            mode_of(&from_file.zenoh_config(Role::Member).unwrap()),
+            "client"
+        );
+        let overridden = MeshArgs {
+            mode: Some("peer".into()),
+            ..from_file
+        };
+        assert_eq!(
+            mode_of(&overridden.zenoh_config(Role::Member).unwrap()),
+            "peer"
+        );
+        // A file that states no mode leaves the role's default.
+        let silent = config_file("no-mode", "{ scouting: { multicast: { enabled: false } } }");
+        let robot = MeshArgs {
+            zenoh_config: Some(silent.clone()),
+            ..MeshArgs::default()
+        };
+        assert_eq!(
+            mode_of(&robot.zenoh_config(Role::Client).unwrap()),
+            "client"
+        );
+        assert_eq!(mode_of(&robot.zenoh_config(Role::Member).unwrap()), "peer");
+        std::fs::remove_file(silent).expect("remove the config file");
+        // Multicast scouting is forced off whatever the file says.
+        let config = overridden.zenoh_config(Role::Member).unwrap();
+        assert_eq!(
+            config.get_json("scouting/multicast/enabled").unwrap(),
+            "false"
+        );
+        std::fs::remove_file(path).expect("remove the config file");
+    }
+
+    #[test]
+    fn an_unknown_mode_is_an_error_naming_it() {
+        let args = MeshArgs {
+            mode: Some("gossip".into()),
+            ..MeshArgs::default()
+        };
+        let err = args.zenoh_config(Role::Member).unwrap_err().to_string();
+        assert!(err.contains("`gossip`"), "{err}");
+    }
 }
