@@ -1,7 +1,9 @@
-//! bf16 matrix-multiply kernels for vla-mesh's `--precision bf16` path.
+//! Matrix-multiply kernels for vla-mesh's Linear layers, on weights packed once at load.
 //!
-//! This crate owns one operation, the Linear-layer product under torch's CPU bf16 autocast
-//! (spec foundry-vla.md §"Precision": "amp_bf16" = autocast bf16 over fp32 weights):
+//! This crate owns one operation in two precisions. The f32 one, `out = a · Wᵀ` in f32 on the
+//! AVX-512F kernel of [`matmul_f32`] / [`PackedF32`] (the `--precision f32` path where the CPU has
+//! AVX-512F), and the Linear-layer product under torch's CPU bf16 autocast (spec foundry-vla.md
+//! §"Precision": "amp_bf16" = autocast bf16 over fp32 weights), the rest of this page:
 //!
 //! ```text
 //! out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ   (+ out when accumulating), f32 accumulation

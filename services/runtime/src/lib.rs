@@ -1,5 +1,6 @@
-//! The vla-mesh model runtime: the forward passes of the served policies, on faer, in f32, or
-//! with bf16 products ([`Precision::Bf16`]) on `vla_kernels`.
+//! The vla-mesh model runtime: the forward passes of the served policies, in f32 or with bf16
+//! products ([`Precision::Bf16`]), the Linear products on `vla_kernels` (faer for the rest, and
+//! for f32 Linear products on CPUs without AVX-512F).
 //!
 //! This crate owns the model math and nothing else: it never opens a socket, never speaks Zenoh
 //! and never sees a robot. The stage workers call into it; the router never does.
@@ -28,7 +29,9 @@ pub mod trace;
 pub mod weights;
 
 pub use error::RuntimeError;
-pub use precision::{available_kernels, bf16_kernel, kernel_report, KernelKind, Precision};
+pub use precision::{
+    available_kernels, bf16_kernel, f32_kernel, kernel_report, KernelKind, Precision,
+};
 
 /// Result alias used throughout the runtime.
 pub type Result<T> = std::result::Result<T, RuntimeError>;

@@ -26,6 +26,16 @@ use std::sync::OnceLock;
 
 pub use vla_kernels::KernelKind;
 
+/// What the f32 path's Linear products run on here: `"avx512f"` (the packed kernel of
+/// [`vla_kernels::matmul_f32`]) or `"faer"` on CPUs without AVX-512F.
+pub fn f32_kernel() -> &'static str {
+    if vla_kernels::f32_kernel_available() {
+        "avx512f"
+    } else {
+        "faer"
+    }
+}
+
 use crate::{Result, RuntimeError};
 
 /// Environment variable that overrides the detected bf16 kernel (`amx`, `avx512_bf16`,

@@ -68,9 +68,10 @@
 //!
 //! # Precision
 //!
-//! [`WorkerConfig::precision`] (`--precision f32|bf16`) picks the runtime's arithmetic: exact
-//! f32 on faer, or bf16 Linear products with f32 accumulation on the GEMM kernel
-//! `vla_runtime::precision` picks for this CPU. The choice is logged at start, announced in
+//! [`WorkerConfig::precision`] (`--precision f32|bf16`) picks the runtime's arithmetic: f32
+//! throughout (Linear products on the packed AVX-512F kernel, or faer without AVX-512F), or
+//! bf16 Linear products with f32 accumulation on the GEMM kernel `vla_runtime::precision` picks
+//! for this CPU. The choice is logged at start, announced in
 //! `WorkerInfo.kernel`, and exported as `vla_worker_kernel_info{stage, precision, kernel} 1`.
 #![deny(missing_docs)]
 

@@ -38,14 +38,20 @@ pub const KERNEL_INFO: &str = "vla_worker_kernel_info";
 /// `vla_worker_ready`: 1 once the model is loaded and the worker discoverable.
 pub const READY: &str = "vla_worker_ready";
 
-/// The `kernel` label of the f32 path, whose products run on faer.
-pub const F32_KERNEL: &str = "faer_f32";
+/// The `kernel` label of the f32 path: `avx512f_f32` where its products run on the packed
+/// AVX-512F kernel, `faer_f32` where they run on faer.
+pub fn f32_kernel_label() -> &'static str {
+    match vla_runtime::f32_kernel() {
+        "avx512f" => "avx512f_f32",
+        _ => "faer_f32",
+    }
+}
 
 /// The `kernel` label (and `WorkerInfo.kernel`) for a stage loaded in `precision` whose bf16
 /// layers use `kernel`.
 pub fn kernel_label(precision: Precision, kernel: Option<KernelKind>) -> &'static str {
     match (precision, kernel) {
-        (Precision::F32, _) => F32_KERNEL,
+        (Precision::F32, _) => f32_kernel_label(),
         (Precision::Bf16, Some(kind)) => kind.as_str(),
         (Precision::Bf16, None) => "unknown",
     }
@@ -249,7 +255,10 @@ mod tests {
 
     #[test]
     fn labels_name_the_f32_path_and_the_bf16_kernel() {
-        assert_eq!(kernel_label(Precision::F32, None), "faer_f32");
+        assert_eq!(
+            kernel_label(Precision::F32, None),
+            format!("{}_f32", vla_runtime::f32_kernel())
+        );
         assert_eq!(
             kernel_label(Precision::Bf16, Some(KernelKind::Portable)),
             "portable"
@@ -266,7 +275,7 @@ mod tests {
         let config = WorkerConfig::new(Stage::Flow, "/m/tiny");
         let m = WorkerMetrics::register(&registry, &config).unwrap();
         assert!(!m.is_ready() && !m.readiness().is_ready());
-        m.serving(Precision::F32, F32_KERNEL);
+        m.serving(Precision::F32, f32_kernel_label());
         assert!(m.readiness().is_ready());
         {
             let _g = m.computing();

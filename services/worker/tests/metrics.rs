@@ -159,7 +159,7 @@ async fn batches_items_kernel_and_readiness_are_exported_exactly() {
             &[
                 ("stage", "vision"),
                 ("precision", "f32"),
-                ("kernel", "faer_f32")
+                ("kernel", kernel_label(Precision::F32, None))
             ]
         ),
         Some(1.0)
@@ -196,7 +196,7 @@ async fn a_bf16_worker_exports_and_announces_the_kernel_it_computes_with() {
     let worker = spawn_worker_with(&server_session, &client, config, Some(metrics.clone())).await;
     within("the worker is ready", metrics.wait_for_readiness(true)).await;
     let kernel = kernel_label(Precision::Bf16, Some(bf16_kernel().expect("a bf16 kernel")));
-    assert_ne!(kernel, "faer_f32");
+    assert_ne!(kernel, kernel_label(Precision::F32, None));
 
     let item = (BatchItem::new(7, "r"), vec![images(&sample)]);
     let (reply, _) = query(

@@ -244,11 +244,11 @@ pub(crate) fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-/// The compute label of a loaded model: `f32 on faer` or `bf16 on amx`.
+/// The compute label of a loaded model: `f32 on avx512f` (or `f32 on faer`) or `bf16 on amx`.
 pub(crate) fn compute_label(precision: Precision, kernel: Option<KernelKind>) -> String {
     match kernel {
         Some(kind) => format!("{precision} on {kind}"),
-        None => format!("{precision} on faer"),
+        None => format!("{precision} on {}", vla_runtime::f32_kernel()),
     }
 }
 

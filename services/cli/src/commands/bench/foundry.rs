@@ -106,7 +106,7 @@ pub(crate) fn stage_work(
 
 /// One mode's measurements at one batch size.
 pub(crate) struct Measured {
-    /// `f32 on faer`, `bf16 on amx`, `torch fp32`, `torch bf16 autocast`.
+    /// `f32 on avx512f`, `bf16 on amx`, `torch fp32`, `torch bf16 autocast`.
     pub label: String,
     /// Requests in the batch.
     pub batch: usize,
