@@ -2,10 +2,10 @@
 //!
 //! Owns [`PackedF32`] (a weight `[n × k]` cut into strips of 32 output columns, each strip `k` rows
 //! of 32 contiguous floats, zero past `n`) and [`matmul_f32`]. It exists because the products of
-//! the exact f32 path are most of an f32 replan and faer's general GEMM reaches about half the
-//! rate of the sgemm PyTorch calls on these shapes (measured in `gemm_bench`): it repacks the
-//! weight on every call and was not written for one fixed operand. Here the weight is packed once
-//! and the A rows are packed per block, as BLIS does.
+//! the f32 path are most of an f32 replan and faer's general GEMM reaches about 0.7× the rate of
+//! the sgemm PyTorch calls on these shapes (BENCHMARKS.md, `gemm_bench`), and far less at a few
+//! rows: it repacks the weight on every call. Here the weight is packed once and the A rows are
+//! packed per block, as BLIS does.
 //!
 //! - **Register block** 14 rows × 32 columns: 28 ZMM accumulators, two B vectors and one
 //!   broadcast of A per step, i.e. 28 FMAs per 2 B loads and 14 broadcasts.
