@@ -197,7 +197,7 @@ pub fn matmul_f32(
         #[cfg(not(target_arch = "x86_64"))]
         let _ = (s0, s1, out_ptr);
     };
-    if threads == 1 || strips == 1 || m * n * k < SERIAL_MACS {
+    if threads == 1 || strips == 1 || m.saturating_mul(n).saturating_mul(k) < SERIAL_MACS {
         sweep(0, strips);
     } else {
         let tasks = threads.min(strips);
@@ -248,35 +248,11 @@ unsafe fn sweep_strips(
             let panel_f32 = panel.as_f32_mut();
             pack_a(a, k, r0, rows, p0, kc, panel_f32);
             let panel_ptr = panel_f32.as_ptr();
-            let row_blocks = rows.div_ceil(MR);
             for s in s0..s1 {
                 let cols = NR.min(n - s * NR);
                 let b = bdata.wrapping_add(s * k * NR + p0 * NR);
-                // The next strip's B block, spread over this strip's row blocks (see `prefetch`).
-                // With few row blocks the kernel streams B at memory speed anyway and the
-                // hardware prefetchers keep up; the extra instructions only cost.
-                let next_b = (s + 1 < s1 && row_blocks >= 4)
-                    .then(|| bdata.wrapping_add((s + 1) * k * NR + p0 * NR));
-                let b_lines = kc * NR * 4 / 64;
-                let per_block = b_lines.div_ceil(row_blocks);
-                for (blk, i0) in (0..rows).step_by(MR).enumerate() {
+                for i0 in (0..rows).step_by(MR) {
                     let mr = MR.min(rows - i0);
-                    if let Some(next_b) = next_b {
-                        let first = blk * per_block;
-                        for line in first..(first + per_block).min(b_lines) {
-                            prefetch(next_b.wrapping_add(line * 16));
-                        }
-                    }
-                    if load && i0 + MR < rows {
-                        // The partial sums the next row block continues, from L3 otherwise.
-                        let next_c = out.0.wrapping_add((r0 + i0 + MR) * n + s * NR);
-                        for r in 0..MR.min(rows - i0 - MR) {
-                            prefetch(next_c.wrapping_add(r * n));
-                            if cols > 16 {
-                                prefetch(next_c.wrapping_add(r * n + 16));
-                            }
-                        }
-                    }
                     let block = Block {
                         a: panel_ptr.wrapping_add(i0 * kc),
                         b,
@@ -295,18 +271,6 @@ unsafe fn sweep_strips(
         }
     }
     give_back(Slot::Panel, panel);
-}
-
-/// A software prefetch of the line holding `p` into L2 (`PREFETCHT1`). At the model's sizes the
-/// weights come from memory and the partial sums `out` from L3: each strip's first row block and
-/// each block's C loads otherwise stall on them (about a third of the f32 kernel's rate in the
-/// model against the same shapes with warm caches).
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn prefetch(p: *const f32) {
-    // SAFETY: a prefetch is only a hint: it never faults and changes nothing the program can
-    // observe, whatever the address.
-    unsafe { _mm_prefetch::<_MM_HINT_T1>(p.cast()) };
 }
 
 /// Packs rows `r0 .. r0 + rows`, columns `p0 .. p0 + kc` of `a` as `[row block][p][MR]`, rows
