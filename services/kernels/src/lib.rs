@@ -174,6 +174,43 @@ pub(crate) fn kernel_available(kind: KernelKind) -> Result<(), KernelError> {
         .map_err(|reason| KernelError::Unavailable { kind, reason })
 }
 
+/// Checks that an activation of `a_len` and an output of `out_len` values fit an `m`-row product
+/// against an `n × k` weight: [`KernelError::Dimension`] when `m × k` or `m × n` overflows,
+/// [`KernelError::ActivationLength`] / [`KernelError::OutputLength`] on a mismatch.
+pub(crate) fn check_lengths(
+    a_len: usize,
+    out_len: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+) -> Result<(), KernelError> {
+    let overflow = |d: usize| KernelError::Dimension {
+        name: "m",
+        value: m,
+        min: 0,
+        max: usize::MAX / d,
+    };
+    let expected_a = m.checked_mul(k).ok_or_else(|| overflow(k))?;
+    let expected_out = m.checked_mul(n).ok_or_else(|| overflow(n))?;
+    if a_len != expected_a {
+        return Err(KernelError::ActivationLength {
+            m,
+            k,
+            expected: expected_a,
+            actual: a_len,
+        });
+    }
+    if out_len != expected_out {
+        return Err(KernelError::OutputLength {
+            m,
+            n,
+            expected: expected_out,
+            actual: out_len,
+        });
+    }
+    Ok(())
+}
+
 /// `out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ` (row-major, f32), added to `out` instead when `accumulate`,
 /// with f32 accumulation, on the kernel `w.kind()`.
 ///
@@ -191,30 +228,7 @@ pub fn matmul_bf16(
     accumulate: bool,
 ) -> Result<(), KernelError> {
     let (n, k) = (w.n(), w.k());
-    let overflow = |d: usize| KernelError::Dimension {
-        name: "m",
-        value: m,
-        min: 0,
-        max: usize::MAX / d,
-    };
-    let a_len = m.checked_mul(k).ok_or_else(|| overflow(k))?;
-    let out_len = m.checked_mul(n).ok_or_else(|| overflow(n))?;
-    if a.len() != a_len {
-        return Err(KernelError::ActivationLength {
-            m,
-            k,
-            expected: a_len,
-            actual: a.len(),
-        });
-    }
-    if out.len() != out_len {
-        return Err(KernelError::OutputLength {
-            m,
-            n,
-            expected: out_len,
-            actual: out.len(),
-        });
-    }
+    check_lengths(a.len(), out.len(), m, n, k)?;
     kernel_available(w.kind())?;
     if m == 0 {
         return Ok(());

@@ -154,30 +154,7 @@ pub fn matmul_f32(
     accumulate: bool,
 ) -> Result<(), KernelError> {
     let (n, k) = (w.n, w.k);
-    let overflow = |d: usize| KernelError::Dimension {
-        name: "m",
-        value: m,
-        min: 0,
-        max: usize::MAX / d,
-    };
-    let a_len = m.checked_mul(k).ok_or_else(|| overflow(k))?;
-    let out_len = m.checked_mul(n).ok_or_else(|| overflow(n))?;
-    if a.len() != a_len {
-        return Err(KernelError::ActivationLength {
-            m,
-            k,
-            expected: a_len,
-            actual: a.len(),
-        });
-    }
-    if out.len() != out_len {
-        return Err(KernelError::OutputLength {
-            m,
-            n,
-            expected: out_len,
-            actual: out.len(),
-        });
-    }
+    crate::check_lengths(a.len(), out.len(), m, n, k)?;
     if !f32_kernel_available() {
         return Err(KernelError::F32Unavailable);
     }
