@@ -11,15 +11,24 @@
 //! layer needs on the serving path.
 //!
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
-//! projection output is read in place. The products run on faer in f32 in both precisions
-//! (bf16 operands here moved the tiny golden sets' bf16 actions past the reference's own
-//! autocast drift for a few percent of a replan), and the softmax is the vectorised one of
-//! [`fastmath`](super::fastmath) in both. Each (segment, head) pair runs as one rayon
-//! task; the score matrix of one pair is the only thing materialised.
+//! projection output is read in place. Everything runs in f32 in both precisions (bf16
+//! operands here moved the tiny golden sets' bf16 actions past the reference's own autocast
+//! drift for a few percent of a replan), and the softmax is the vectorised one of
+//! [`fastmath`](super::fastmath) in both.
+//!
+//! Every sequence is one rayon task, with one of two schedules chosen by its own length (never
+//! by what it is batched with, so batching leaves results bit-identical):
+//! - **short sequences** (at most [`DIRECT_KEYS`] keys: the flow head's 15 tokens per request):
+//!   each query row computed in place from the strided views into the sequence's rows of the
+//!   output, with one row of scores on the stack. Per-head copies and a GEMM
+//!   call per 15 × 15 product cost far more than the arithmetic there (they were a tenth of the
+//!   flow head at batch 16).
+//! - **long sequences** (the LLM's prompt, the ViT): each head is a nested rayon task whose
+//!   `q·kᵀ` and `p·v` run on faer; the score matrix of one head is the only thing materialised.
 
 use rayon::prelude::*;
 
-use super::fastmath;
+use super::fastmath::{self, KeyRows};
 use super::linear::matmul_transposed;
 
 /// Which keys a query may see.
@@ -55,6 +64,9 @@ pub struct Segment {
     pub k_len: usize,
 }
 
+/// Longest sequence (in keys) run by the direct schedule.
+pub const DIRECT_KEYS: usize = 64;
+
 /// Attention for every segment and head; returns `[Σ q_len, heads·head_dim]` in segment order.
 #[allow(clippy::too_many_arguments)]
 pub fn attention(
@@ -69,27 +81,82 @@ pub fn attention(
     let width = heads * head_dim;
     let total_q: usize = segments.iter().map(|s| s.q_len).sum();
     let scale = 1.0 / (head_dim as f32).sqrt();
-    let tasks: Vec<(usize, usize)> = (0..segments.len())
-        .flat_map(|s| (0..heads).map(move |h| (s, h)))
-        .collect();
-    let results: Vec<Vec<f32>> = tasks
-        .par_iter()
-        .map(|&(s, h)| head_attention(q, k, v, segments[s], h, head_dim, scale, mask))
-        .collect();
     let mut out = vec![0.0; total_q * width];
-    let mut row_base = Vec::with_capacity(segments.len());
-    let mut acc = 0;
+    let mut blocks = Vec::with_capacity(segments.len());
+    let mut rest = out.as_mut_slice();
     for seg in segments {
-        row_base.push(acc);
-        acc += seg.q_len;
+        let (block, tail) = rest.split_at_mut(seg.q_len * width);
+        blocks.push((*seg, block));
+        rest = tail;
     }
-    for (&(s, h), result) in tasks.iter().zip(&results) {
-        for (i, row) in result.chunks_exact(head_dim).enumerate() {
-            let at = (row_base[s] + i) * width + h * head_dim;
-            out[at..at + head_dim].copy_from_slice(row);
+    // The schedule depends on the segment alone, so a request's result does not depend on what
+    // it is batched with.
+    blocks.into_par_iter().for_each(|(seg, block)| {
+        if seg.k_len <= DIRECT_KEYS && k.stride == v.stride {
+            direct_segment(q, k, v, seg, heads, head_dim, mask, scale, block);
+        } else {
+            let results: Vec<Vec<f32>> = (0..heads)
+                .into_par_iter()
+                .map(|h| head_attention(q, k, v, seg, h, head_dim, scale, mask))
+                .collect();
+            for (h, result) in results.iter().enumerate() {
+                for (row, values) in block
+                    .chunks_exact_mut(width)
+                    .zip(result.chunks_exact(head_dim))
+                {
+                    row[h * head_dim..(h + 1) * head_dim].copy_from_slice(values);
+                }
+            }
+        }
+    });
+    out
+}
+
+/// Which keys query `i` of `lq` may see among `lk` (queries aligned to the end of the keys).
+fn visible_keys(mask: AttentionMask, i: usize, lq: usize, lk: usize) -> usize {
+    match mask {
+        AttentionMask::Bidirectional => lk,
+        AttentionMask::Causal => (lk + i + 1).saturating_sub(lq).min(lk),
+    }
+}
+
+/// The short-sequence schedule: every head of one segment, rows written in place into `block`
+/// (the segment's `[q_len, heads·head_dim]` output rows).
+#[allow(clippy::too_many_arguments)]
+fn direct_segment(
+    q: RowView,
+    k: RowView,
+    v: RowView,
+    seg: Segment,
+    heads: usize,
+    head_dim: usize,
+    mask: AttentionMask,
+    scale: f32,
+    block: &mut [f32],
+) {
+    let width = heads * head_dim;
+    let mut scores = [0.0f32; DIRECT_KEYS];
+    let (k_at, v_at) = (seg.k_start * k.stride, seg.k_start * v.stride);
+    for (i, out_row) in block.chunks_exact_mut(width).enumerate() {
+        let visible = visible_keys(mask, i, seg.q_len, seg.k_len);
+        let q_at = (seg.q_start + i) * q.stride + q.offset;
+        for h in 0..heads {
+            let col = h * head_dim;
+            let keys = KeyRows {
+                k: &k.data[k_at + k.offset + col..],
+                v: &v.data[v_at + v.offset + col..],
+                stride: k.stride,
+                visible,
+            };
+            fastmath::attend_row(
+                &mut out_row[col..col + head_dim],
+                &q.data[q_at + col..q_at + col + head_dim],
+                keys,
+                scale,
+                &mut scores,
+            );
         }
     }
-    out
 }
 
 fn gather(view: RowView, start: usize, len: usize, col: usize, head_dim: usize) -> Vec<f32> {
@@ -120,11 +187,7 @@ fn head_attention(
     let mut scores = vec![0.0; lq * lk];
     matmul_transposed(&qh, lq, head_dim, &kh, lk, &mut scores, false);
     for (i, row) in scores.chunks_exact_mut(lk).enumerate() {
-        let visible = match mask {
-            AttentionMask::Bidirectional => lk,
-            AttentionMask::Causal => (lk + i + 1).saturating_sub(lq).min(lk),
-        };
-        fastmath::softmax_prefix(row, visible, scale);
+        fastmath::softmax_prefix(row, visible_keys(mask, i, lq, lk), scale);
     }
     // out = P · V, computed as P · (Vᵀ)ᵀ so the one product routine serves both.
     let mut vt = vec![0.0; head_dim * lk];
@@ -211,6 +274,38 @@ mod tests {
             let want = slow(&q, &k, &v, lq, lk, d, causal);
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() < 1e-5, "lq={lq} causal={causal}: {g} vs {w}");
+            }
+        }
+    }
+
+    #[test]
+    fn both_schedules_match_the_definition() {
+        // Short sequences take the direct schedule, long ones the per-head GEMMs.
+        let d = 8;
+        for lk in [DIRECT_KEYS, DIRECT_KEYS + 9] {
+            let k = data(lk * d, 1);
+            let v = data(lk * d, 2);
+            for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (5, true)] {
+                let q = data(lq * d, 3);
+                let mask = if causal {
+                    AttentionMask::Causal
+                } else {
+                    AttentionMask::Bidirectional
+                };
+                let seg = Segment {
+                    q_start: 0,
+                    q_len: lq,
+                    k_start: 0,
+                    k_len: lk,
+                };
+                let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
+                let want = slow(&q, &k, &v, lq, lk, d, causal);
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() < 1e-5,
+                        "lk={lk} lq={lq} causal={causal}: {g} vs {w}"
+                    );
+                }
             }
         }
     }

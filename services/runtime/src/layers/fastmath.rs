@@ -209,6 +209,65 @@ multiversion! {
     }
 }
 
+/// Dot product over 16 lanes (one ZMM of partial sums), then the tail.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    const L: usize = 16;
+    let mut lanes = [0.0f32; L];
+    let (ac, bc) = (a.chunks_exact(L), b.chunks_exact(L));
+    let tail: f32 = ac
+        .remainder()
+        .iter()
+        .zip(bc.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (ca, cb) in ac.zip(bc) {
+        for ((s, x), y) in lanes.iter_mut().zip(ca).zip(cb) {
+            *s += x * y;
+        }
+    }
+    lanes.iter().sum::<f32>() + tail
+}
+
+/// The keys and values one query row attends to: row `j` of each starts at `j · stride` of
+/// `k` / `v`, and the first `visible` rows are seen.
+#[derive(Clone, Copy, Debug)]
+pub struct KeyRows<'a> {
+    /// Keys, from the head's first column of the first row.
+    pub k: &'a [f32],
+    /// Values, laid out like `k`.
+    pub v: &'a [f32],
+    /// Values between consecutive rows.
+    pub stride: usize,
+    /// Rows the query sees.
+    pub visible: usize,
+}
+
+multiversion! {
+    /// One query row of attention over a few keys, with nothing materialised but the scores:
+    /// `out = softmax(scale · q · Kᵀ) · V` over the visible rows of `keys` (each `out.len()`
+    /// wide). `scores` holds at least `keys.visible` values. With no visible key the row is
+    /// zero, as the masked softmax gives.
+    fn attend_row(out: &mut [f32], q: &[f32], keys: KeyRows<'_>, scale: f32, scores: &mut [f32]) {
+        let (d, stride, visible) = (out.len(), keys.stride, keys.visible);
+        let (k, v) = (keys.k, keys.v);
+        let scores = &mut scores[..visible];
+        for (j, s) in scores.iter_mut().enumerate() {
+            *s = dot(q, &k[j * stride..j * stride + d]);
+        }
+        out.fill(0.0);
+        if visible == 0 {
+            return;
+        }
+        softmax_row(scores, scale);
+        for (j, &p) in scores.iter().enumerate() {
+            for (o, &x) in out.iter_mut().zip(&v[j * stride..j * stride + d]) {
+                *o += p * x;
+            }
+        }
+    }
+}
+
 /// GELU (tanh form) in place, split over the rayon pool.
 pub fn gelu_tanh(x: &mut [f32]) {
     x.par_chunks_mut(CHUNK).for_each(gelu_tanh_chunk);

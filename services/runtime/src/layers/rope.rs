@@ -9,6 +9,8 @@
 //! (`attention.pos_embed.inv_freq`) and angles are formed in f32, which keeps the port at the
 //! reference's floor.
 
+use rayon::prelude::*;
+
 use crate::weights::Weights;
 use crate::Result;
 
@@ -40,37 +42,113 @@ impl Rope {
         &self.inv_freq
     }
 
-    /// Rotates, in place, `heads` head vectors per row of `x` (row stride `stride`, head 0 at
-    /// column `offset`), row `r` being at position `positions[r]`.
+    /// The cos/sin table of positions `0..positions`, for [`Rope::apply_with`].
+    pub fn table(&self, positions: usize) -> RopeTable {
+        let half = self.inv_freq.len();
+        let mut cos = Vec::with_capacity(positions * half);
+        let mut sin = Vec::with_capacity(positions * half);
+        for p in 0..positions {
+            for &f in &self.inv_freq {
+                let theta = p as f32 * f;
+                cos.push(libm::cosf(theta));
+                sin.push(libm::sinf(theta));
+            }
+        }
+        RopeTable {
+            inv_freq: self.inv_freq.clone(),
+            positions,
+            cos,
+            sin,
+        }
+    }
+
+    /// Rotates, in place, `heads` head vectors at each column offset of `offsets` per row of `x`
+    /// (row stride `stride`), row `r` being at position `positions[r]`. Builds its own table; a
+    /// stack of layers shares one through [`Rope::apply_with`].
     pub fn apply(
         &self,
         x: &mut [f32],
         stride: usize,
-        offset: usize,
+        offsets: &[usize],
         heads: usize,
         positions: &[usize],
     ) {
+        let table = self.table(positions.iter().max().map_or(0, |&p| p + 1));
+        self.apply_with(&table, x, stride, offsets, heads, positions);
+    }
+
+    /// [`Rope::apply`] with a table made by [`Rope::table`] of a rope with the same frequencies
+    /// (see [`RopeTable::serves`]) covering every position. Rows are split over the rayon pool.
+    pub fn apply_with(
+        &self,
+        table: &RopeTable,
+        x: &mut [f32],
+        stride: usize,
+        offsets: &[usize],
+        heads: usize,
+        positions: &[usize],
+    ) {
+        assert!(
+            table.serves(self),
+            "rope table built from other frequencies"
+        );
         let half = self.inv_freq.len();
         let head_dim = 2 * half;
-        let mut cos = vec![0.0f32; half];
-        let mut sin = vec![0.0f32; half];
-        for (r, &pos) in positions.iter().enumerate() {
-            for j in 0..half {
-                let theta = pos as f32 * self.inv_freq[j];
-                cos[j] = libm::cosf(theta);
-                sin[j] = libm::sinf(theta);
-            }
-            let row = &mut x[r * stride..(r + 1) * stride];
-            for h in 0..heads {
-                let base = offset + h * head_dim;
-                for j in 0..half {
-                    let a = row[base + j];
-                    let b = row[base + half + j];
-                    row[base + j] = a * cos[j] - b * sin[j];
-                    row[base + half + j] = b * cos[j] + a * sin[j];
+        x.par_chunks_exact_mut(stride)
+            .zip(positions.par_iter())
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(row, &pos)| {
+                assert!(
+                    pos < table.positions,
+                    "position {pos} outside the rope table"
+                );
+                let cos = &table.cos[pos * half..(pos + 1) * half];
+                let sin = &table.sin[pos * half..(pos + 1) * half];
+                for &offset in offsets {
+                    for h in 0..heads {
+                        let base = offset + h * head_dim;
+                        let (lo, hi) = row[base..base + head_dim].split_at_mut(half);
+                        for (((a, b), &c), &s) in lo.iter_mut().zip(hi).zip(cos).zip(sin) {
+                            let (x0, x1) = (*a, *b);
+                            *a = x0 * c - x1 * s;
+                            *b = x1 * c + x0 * s;
+                        }
+                    }
                 }
-            }
-        }
+            });
+    }
+}
+
+/// Rows per rayon task when rotating: a row is only a few thousand multiply-adds.
+const ROWS_PER_TASK: usize = 16;
+
+/// Precomputed `cos θ`, `sin θ` of positions `0..positions` for one set of frequencies.
+///
+/// The angles are the same in every layer of a stack (the checkpoint saves one identical
+/// `inv_freq` per layer), so a forward pass computes them once instead of once per row, per
+/// layer and per tensor; values are bit-identical to computing them in place.
+#[derive(Clone, Debug)]
+pub struct RopeTable {
+    inv_freq: Vec<f32>,
+    positions: usize,
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+}
+
+impl RopeTable {
+    /// Whether the table was built from `rope`'s frequencies (bit for bit).
+    pub fn serves(&self, rope: &Rope) -> bool {
+        self.inv_freq.len() == rope.inv_freq.len()
+            && self
+                .inv_freq
+                .iter()
+                .zip(&rope.inv_freq)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+
+    /// Positions covered.
+    pub fn positions(&self) -> usize {
+        self.positions
     }
 }
 
@@ -82,9 +160,9 @@ mod tests {
     fn position_zero_is_identity_and_rotation_preserves_norms() {
         let rope = Rope::with_base(4, 10000.0);
         let mut x = vec![1.0, 2.0, 3.0, 4.0];
-        rope.apply(&mut x, 4, 0, 1, &[0]);
+        rope.apply(&mut x, 4, &[0], 1, &[0]);
         assert_eq!(x, vec![1.0, 2.0, 3.0, 4.0]);
-        rope.apply(&mut x, 4, 0, 1, &[5]);
+        rope.apply(&mut x, 4, &[0], 1, &[5]);
         let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>();
         assert!((norm(&x) - 30.0).abs() < 1e-4);
         // Rotate-half pairs element j with j + d/2, not with its neighbour.
@@ -99,10 +177,43 @@ mod tests {
         let k0: Vec<f32> = (0..8).map(|i| 1.0 - i as f32 * 0.2).collect();
         let dot_at = |pq, pk| {
             let (mut q, mut k) = (q0.clone(), k0.clone());
-            rope.apply(&mut q, 8, 0, 1, &[pq]);
-            rope.apply(&mut k, 8, 0, 1, &[pk]);
+            rope.apply(&mut q, 8, &[0], 1, &[pq]);
+            rope.apply(&mut k, 8, &[0], 1, &[pk]);
             q.iter().zip(&k).map(|(a, b)| a * b).sum::<f32>()
         };
         assert!((dot_at(7, 3) - dot_at(14, 10)).abs() < 1e-4);
+    }
+
+    #[test]
+    fn a_shared_table_rotates_exactly_like_angles_computed_per_row() {
+        let rope = Rope::with_base(8, 10000.0);
+        let (heads, width) = (2, 16);
+        let stride = 3 * width;
+        let positions = [0, 3, 1, 7, 7, 2];
+        let x: Vec<f32> = (0..positions.len() * stride)
+            .map(|i| (i % 13) as f32 * 0.25 - 1.5)
+            .collect();
+        // The definition, one row and one head at a time.
+        let mut want = x.clone();
+        for (r, &p) in positions.iter().enumerate() {
+            for offset in [0, width] {
+                for h in 0..heads {
+                    let base = r * stride + offset + h * 8;
+                    for j in 0..4 {
+                        let theta = p as f32 * rope.inv_freq[j];
+                        let (c, s) = (libm::cosf(theta), libm::sinf(theta));
+                        let (a, b) = (want[base + j], want[base + 4 + j]);
+                        want[base + j] = a * c - b * s;
+                        want[base + 4 + j] = b * c + a * s;
+                    }
+                }
+            }
+        }
+        let table = rope.table(8);
+        let mut got = x.clone();
+        rope.apply_with(&table, &mut got, stride, &[0, width], heads, &positions);
+        assert_eq!(got, want, "q and k rotated, v untouched");
+        assert!(table.serves(&rope));
+        assert!(!table.serves(&Rope::with_base(8, 500.0)));
     }
 }

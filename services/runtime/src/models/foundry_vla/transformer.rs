@@ -14,6 +14,7 @@
 
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::fastmath;
+use crate::layers::rope::RopeTable;
 use crate::layers::{LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
@@ -193,8 +194,16 @@ impl Transformer {
         block
             .in_proj
             .forward_into(&scratch.normed[..rows * d], rows, qkv);
-        block.rope.apply(qkv, 3 * d, 0, self.cfg.heads, positions);
-        block.rope.apply(qkv, 3 * d, d, self.cfg.heads, positions);
+        let rope_table = match scratch.rope.take() {
+            Some(table) if table.serves(&block.rope) => table,
+            _ => block
+                .rope
+                .table(positions.iter().max().map_or(0, |&p| p + 1)),
+        };
+        block
+            .rope
+            .apply_with(&rope_table, qkv, 3 * d, &[0, d], self.cfg.heads, positions);
+        scratch.rope = Some(rope_table);
         let qkv = &scratch.qkv[..rows * 3 * d];
         let view = |offset| RowView {
             data: qkv,
@@ -265,7 +274,8 @@ impl Transformer {
 
 /// A forward pass's intermediates, kept from one layer to the next: every layer of a stack has
 /// the same shapes, so after the first one nothing is allocated or zero-filled again (at
-/// 560 rows the fused MLP alone is 25 MB, which glibc would otherwise clear on every layer).
+/// 560 rows the fused MLP alone is 25 MB, which glibc would otherwise clear on every layer),
+/// and the rotary angles are computed once.
 #[derive(Default)]
 struct Scratch {
     normed: Vec<f32>,
@@ -273,6 +283,8 @@ struct Scratch {
     fused: Vec<f32>,
     gated: Vec<f32>,
     mlp: Vec<f32>,
+    /// The rotary angles, shared by every layer with the same frequencies.
+    rope: Option<RopeTable>,
 }
 
 impl Scratch {
