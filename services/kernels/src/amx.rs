@@ -13,11 +13,12 @@
 //! - **Panel**: A converted with `VCVTNE2PS2BF16` (see [`crate::avx512`]) straight into tile order: row
 //!   tile `i`, k-tile `t` is 1 KiB at `(i·k_tiles + t)·1 KiB`, rows past `m` zero. Tile loads then
 //!   read contiguous 64-byte lines with no cache-set conflicts, whatever `k` is.
-//! - **Accumulators**: C lives in a per-thread block of tiles (row tile `i`, strip `j` at
-//!   `(i·strips + j)·1 KiB`) for one column block, copied out to `out` once at the end (and in first
-//!   when accumulating). Tile loads and stores then always cover whole, 64-byte aligned lines: on the
-//!   development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns instead of ~2.5 ns,
-//!   and `out` (row stride `n·4`, allocator alignment) gives no such guarantee. Edges need no special
+//! - **Accumulators**: C tiles are loaded and stored where every tile row is a whole, 64-byte aligned
+//!   line: on the development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns
+//!   instead of ~2.5 ns. When `out` guarantees that (64-byte aligned, whole row tiles, `n` a multiple
+//!   of 16 and at least [`DIRECT_MIN_N`]), C lives in `out` itself; otherwise in a per-thread block of
+//!   tiles (row tile `i`, strip `j` at `(i·strips + j)·1 KiB`) for one column block, copied out to
+//!   `out` once at the end (and in first when accumulating). Edges need no special
 //!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
 //!   clips to `m × n`.
 //! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the whole depth for a single row pair,
@@ -35,6 +36,8 @@ use crate::driver::Kernel;
 use crate::pack::{PackedWeight, KTILE, STRIP};
 use std::arch::asm;
 
+/// Narrowest output whose C tiles are kept in `out` itself (see [`compute_block`]).
+const DIRECT_MIN_N: usize = 2048;
 /// k-tiles (32 deep) per cache block.
 const KC_TILES: usize = 8;
 /// Strips per column block.
@@ -197,15 +200,25 @@ unsafe fn compute_block(
     // strips is one contiguous run) instead of jumping to another strip every 8 KiB, and C is
     // loaded and stored once instead of once per k block.
     let kc_tiles = if row_tiles <= 2 { k_tiles } else { KC_TILES };
+    // C tiles live in `out` itself when its tiles are whole, aligned cache lines (rows a
+    // multiple of 16, n of 16, `out` 64-byte aligned: the runtime's scratch buffers are) and
+    // wide: the copies through the accumulator were a tenth of the kernel's time. At n = 1024
+    // the 16 rows of a tile, 4 KiB apart, fall into one L1 set and the accumulator stays faster.
+    let n = w.n();
+    let direct = rows.is_multiple_of(16)
+        && n.is_multiple_of(STRIP)
+        && n >= DIRECT_MIN_N
+        && (out as usize).is_multiple_of(64);
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
-        let block = AccumBlock {
-            acc,
-            strips: ne - nb,
+        let block = if direct {
+            CTiles::in_out(out, n, nb)
+        } else {
+            CTiles::accumulator(acc, ne - nb)
         };
-        if accumulate {
+        if accumulate && !direct {
             // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
-            unsafe { block.load_from(out, w.n(), rows, nb) };
+            unsafe { block.load_from(out, n, rows, nb) };
         }
         for kb in (0..k_tiles).step_by(kc_tiles) {
             let kcount = kc_tiles.min(k_tiles - kb);
@@ -229,11 +242,13 @@ unsafe fn compute_block(
                             block.tile(ti + 1, sj - nb),
                             block.tile(ti + 1, sj + 1 - nb),
                         ],
+                        c_stride: block.stride,
                         k_tiles: kcount,
                         load,
                     };
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
-                    // flags enable, and so do the accumulator tiles (1 KiB each, 64-byte aligned).
+                    // flags enable, and so do the C tiles (in `out`: whole tiles inside its rows and
+                    // columns; in the accumulator: 1 KiB each, 64-byte aligned).
                     unsafe {
                         match (two_rows, two_cols) {
                             (true, true) => micro::<true, true>(&ops),
@@ -245,28 +260,60 @@ unsafe fn compute_block(
                 }
             }
         }
-        // SAFETY: as for `load_from`.
-        unsafe { block.store_to(out, w.n(), rows, nb) };
+        if !direct {
+            // SAFETY: as for `load_from`.
+            unsafe { block.store_to(out, n, rows, nb) };
+        }
     }
     // SAFETY: releases the tile state configured above; no tile is used after this.
     unsafe { asm!("tilerelease", options(nostack, preserves_flags, nomem)) };
     give_back(Slot::Accum, accum);
 }
 
-/// The C tiles of one column block: tile (row tile i, strip j) is 16×16 f32 at `(i·strips + j)·1 KiB`.
-/// Tile loads and stores then always hit whole, aligned cache lines, whatever `out`'s alignment and `n`.
-struct AccumBlock {
-    acc: *mut f32,
+/// Where the C tiles of one column block live: tile (row tile i, strip j) starts at
+/// `base + i·tile_row + j·tile_col` floats, its rows `stride` bytes apart. Either the accumulator
+/// (tile `(i·strips + j)·1 KiB`, rows 64 bytes apart) or `out` itself (rows `n·4` bytes apart).
+/// Tile loads and stores hit whole, aligned cache lines in both.
+struct CTiles {
+    base: *mut f32,
+    tile_row: usize,
+    tile_col: usize,
+    stride: usize,
+    /// Strips held (the accumulator's width; unused for `out`).
     strips: usize,
 }
 
-impl AccumBlock {
-    /// Start of tile (i, j); may point past the block for tiles the shape flags disable.
-    fn tile(&self, i: usize, j: usize) -> *mut f32 {
-        self.acc.wrapping_add((i * self.strips + j) * 256)
+impl CTiles {
+    /// The per-thread accumulator holding `strips` strips.
+    fn accumulator(acc: *mut f32, strips: usize) -> Self {
+        CTiles {
+            base: acc,
+            tile_row: strips * 256,
+            tile_col: 256,
+            stride: TILE_ROW_BYTES,
+            strips,
+        }
     }
 
-    /// Copies the valid part of `out` (rows `..rows`, strips `s0..s0+strips`) into the tiles.
+    /// `out` (row stride `n` floats) from strip `s0` on.
+    fn in_out(out: *mut f32, n: usize, s0: usize) -> Self {
+        CTiles {
+            base: out.wrapping_add(s0 * STRIP),
+            tile_row: 16 * n,
+            tile_col: STRIP,
+            stride: n * 4,
+            strips: 0,
+        }
+    }
+
+    /// Start of tile (i, j); may point past the block for tiles the shape flags disable.
+    fn tile(&self, i: usize, j: usize) -> *mut f32 {
+        self.base
+            .wrapping_add(i * self.tile_row + j * self.tile_col)
+    }
+
+    /// Copies the valid part of `out` (rows `..rows`, strips `s0..s0+strips`) into the tiles of an
+    /// accumulator.
     ///
     /// # Safety
     /// `out` valid for `rows` rows of `n` floats; the accumulator holds `row_tiles × strips` tiles.
@@ -297,7 +344,7 @@ impl AccumBlock {
     /// Copies the tiles' valid part back to `out`.
     ///
     /// # Safety
-    /// As [`AccumBlock::load_from`], with `out` writable.
+    /// As [`CTiles::load_from`], with `out` writable.
     #[target_feature(enable = "avx512f")]
     unsafe fn store_to(&self, out: *mut f32, n: usize, rows: usize, s0: usize) {
         for r in 0..rows {
@@ -327,6 +374,8 @@ struct Micro {
     b1: *const u16,
     /// Accumulator tiles C00, C01, C10, C11.
     c: [*mut f32; 4],
+    /// Bytes between rows of the C tiles.
+    c_stride: usize,
     k_tiles: usize,
     load: bool,
 }
@@ -336,22 +385,22 @@ struct Micro {
 ///
 /// # Safety
 /// Tiles configured by [`TileConfig::full_tiles`]; every enabled A/B tile readable as `k_tiles`
-/// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes at its stride.
+/// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes `c_stride` apart.
 #[inline(always)]
 unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;
-    let c = &k.c;
+    let (c, cs) = (&k.c, k.c_stride);
     // SAFETY: the contract above covers every tile access; tile registers are not Rust state.
     unsafe {
         if k.load {
-            tile_load!("0", c[0], row);
+            tile_load!("0", c[0], cs);
             if COLS2 {
-                tile_load!("1", c[1], row);
+                tile_load!("1", c[1], cs);
             }
             if ROWS2 {
-                tile_load!("2", c[2], row);
+                tile_load!("2", c[2], cs);
                 if COLS2 {
-                    tile_load!("3", c[3], row);
+                    tile_load!("3", c[3], cs);
                 }
             }
         } else {
@@ -377,14 +426,14 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
                 }
             }
         }
-        tile_store!("0", c[0], row);
+        tile_store!("0", c[0], cs);
         if COLS2 {
-            tile_store!("1", c[1], row);
+            tile_store!("1", c[1], cs);
         }
         if ROWS2 {
-            tile_store!("2", c[2], row);
+            tile_store!("2", c[2], cs);
             if COLS2 {
-                tile_store!("3", c[3], row);
+                tile_store!("3", c[3], cs);
             }
         }
     }

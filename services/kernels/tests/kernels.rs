@@ -162,6 +162,72 @@ fn accumulate_adds_the_product_to_out() {
     println!("kernels run: {}", ran(&kinds));
 }
 
+/// `len` values of `buf` starting at a 64-byte boundary plus `skew_floats`.
+fn placed(buf: &mut [f32], len: usize, skew_floats: usize) -> &mut [f32] {
+    let at = buf.as_ptr().align_offset(64) + skew_floats;
+    &mut buf[at..at + len]
+}
+
+#[test]
+fn results_do_not_depend_on_where_the_output_lies() {
+    // Whole row tiles and wide outputs on a cache line let the AMX kernel keep C in the output
+    // itself; a skewed output goes through its accumulator. Both, and every other kernel, must
+    // give bit-identical products, with and without accumulation, over several column blocks
+    // and k blocks (k = 600 is not a multiple of the 256-deep blocks).
+    let kinds = available_kernels();
+    let mut rng = Rng(29);
+    for &(m, k, n) in &[
+        (32usize, 600usize, 2048usize),
+        (48, 600, 2080),
+        (16, 600, 1024),
+    ] {
+        let a = rng.vec(m * k);
+        let w = rng.vec(n * k);
+        let base = rng.vec(m * n);
+        let (prod, bound) = reference(&a, &w, m, n, k);
+        for &kind in &kinds {
+            let packed = PackedWeight::from_f32(&w, n, k, kind).unwrap();
+            for accumulate in [false, true] {
+                let mut results = Vec::new();
+                for skew in [0, 1, 4] {
+                    let mut buf = vec![0.0f32; m * n + 32];
+                    let out = placed(&mut buf, m * n, skew);
+                    out.copy_from_slice(&base);
+                    matmul_bf16(&a, m, &packed, out, accumulate).unwrap();
+                    results.push(out.to_vec());
+                }
+                assert_eq!(
+                    results[0], results[1],
+                    "{kind} m={m} n={n} acc={accumulate}"
+                );
+                assert_eq!(
+                    results[0], results[2],
+                    "{kind} m={m} n={n} acc={accumulate}"
+                );
+                let want: Vec<f64> = if accumulate {
+                    prod.iter()
+                        .zip(&base)
+                        .map(|(p, c)| p + f64::from(*c))
+                        .collect()
+                } else {
+                    prod.clone()
+                };
+                let bound: Vec<f64> = if accumulate {
+                    bound
+                        .iter()
+                        .zip(&base)
+                        .map(|(b, c)| b + f64::from(c.abs()))
+                        .collect()
+                } else {
+                    bound.clone()
+                };
+                assert_close(kind, (m, k, n), &results[0], &want, &bound);
+            }
+        }
+    }
+    println!("kernels run: {}", ran(&kinds));
+}
+
 #[test]
 fn kernels_agree_with_each_other_on_a_model_shape() {
     let kinds = available_kernels();

@@ -46,3 +46,56 @@ pub fn release_free_memory() {
         libc::malloc_trim(0);
     }
 }
+
+/// A reusable activation buffer whose contents start on a cache line.
+///
+/// The forward passes keep one per intermediate and reuse it from layer to layer. The AMX
+/// kernel keeps its C tiles in the output itself when the output starts on a 64-byte line
+/// (its tiles are then whole lines), which saves copying every result through a separate
+/// accumulator; a `Vec`'s own alignment is only that of `f32`, so the buffer keeps a few spare
+/// values and starts its slice at the first line boundary.
+#[derive(Debug, Default)]
+pub struct ScratchBuf(Vec<f32>);
+
+impl ScratchBuf {
+    /// Values kept spare so that some start within them is 64-byte aligned.
+    const SPARE: usize = 64 / std::mem::size_of::<f32>() - 1;
+
+    /// The first `len` values, grown (zero-filled) when shorter. Callers overwrite them all.
+    pub fn sized(&mut self, len: usize) -> &mut [f32] {
+        if self.0.len() < len + Self::SPARE {
+            self.0.resize(len + Self::SPARE, 0.0);
+        }
+        let at = self.start();
+        &mut self.0[at..at + len]
+    }
+
+    /// The first `len` values as last written through [`ScratchBuf::sized`].
+    pub fn get(&self, len: usize) -> &[f32] {
+        let at = self.start();
+        &self.0[at..at + len]
+    }
+
+    fn start(&self) -> usize {
+        self.0.as_ptr().align_offset(64).min(Self::SPARE)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scratch_slices_start_on_a_cache_line_and_keep_their_values() {
+        let mut buf = ScratchBuf::default();
+        for len in [1, 15, 16, 1000, 3] {
+            let s = buf.sized(len);
+            assert_eq!(s.len(), len);
+            assert_eq!(s.as_ptr() as usize % 64, 0, "len {len}");
+            for (i, v) in s.iter_mut().enumerate() {
+                *v = i as f32;
+            }
+            assert_eq!(buf.get(len)[len - 1], (len - 1) as f32);
+        }
+    }
+}

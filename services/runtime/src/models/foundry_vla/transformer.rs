@@ -12,6 +12,7 @@
 //! ([`Taps::tail`]), that layer computes queries, the output projection and the MLP for those
 //! rows alone; keys and values still cover the whole sequence.
 
+use crate::alloc::ScratchBuf;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::rope::RopeTable;
@@ -188,12 +189,13 @@ impl Transformer {
     ) -> Vec<f32> {
         let d = self.cfg.dim;
         let rows = positions.len();
-        let h = Scratch::sized(&mut scratch.normed, rows * d);
-        block.attention_norm.forward_into(x, h);
-        let qkv = Scratch::sized(&mut scratch.qkv, rows * 3 * d);
+        block
+            .attention_norm
+            .forward_into(x, scratch.normed.sized(rows * d));
+        let qkv = scratch.qkv.sized(rows * 3 * d);
         block
             .in_proj
-            .forward_into(&scratch.normed[..rows * d], rows, qkv);
+            .forward_into(scratch.normed.get(rows * d), rows, qkv);
         let rope_table = match scratch.rope.take() {
             Some(table) if table.serves(&block.rope) => table,
             _ => block
@@ -204,7 +206,7 @@ impl Transformer {
             .rope
             .apply_with(&rope_table, qkv, 3 * d, &[0, d], self.cfg.heads, positions);
         scratch.rope = Some(rope_table);
-        let qkv = &scratch.qkv[..rows * 3 * d];
+        let qkv = scratch.qkv.get(rows * 3 * d);
         let view = |offset| RowView {
             data: qkv,
             stride: 3 * d,
@@ -248,23 +250,21 @@ impl Transformer {
             }
         }
         let (f, n) = (self.cfg.ffn_dim, q_rows * d);
-        block
-            .ffn_norm
-            .forward_into(&y, Scratch::sized(&mut scratch.normed, n));
+        block.ffn_norm.forward_into(&y, scratch.normed.sized(n));
         block.w12.forward_into(
-            &scratch.normed[..n],
+            scratch.normed.get(n),
             q_rows,
-            Scratch::sized(&mut scratch.fused, q_rows * 2 * f),
+            scratch.fused.sized(q_rows * 2 * f),
         );
-        let (fused, gated) = (
-            &scratch.fused[..q_rows * 2 * f],
-            Scratch::sized(&mut scratch.gated, q_rows * f),
+        fastmath::swiglu_into(
+            scratch.fused.get(q_rows * 2 * f),
+            f,
+            scratch.gated.sized(q_rows * f),
         );
-        fastmath::swiglu_into(fused, f, gated);
-        let mlp = Scratch::sized(&mut scratch.mlp, n);
+        let mlp = scratch.mlp.sized(n);
         block
             .w3
-            .forward_into(&scratch.gated[..q_rows * f], q_rows, mlp);
+            .forward_into(scratch.gated.get(q_rows * f), q_rows, mlp);
         for (a, b) in y.iter_mut().zip(mlp.iter()) {
             *a += b;
         }
@@ -278,24 +278,13 @@ impl Transformer {
 /// and the rotary angles are computed once.
 #[derive(Default)]
 struct Scratch {
-    normed: Vec<f32>,
-    qkv: Vec<f32>,
-    fused: Vec<f32>,
-    gated: Vec<f32>,
-    mlp: Vec<f32>,
+    normed: ScratchBuf,
+    qkv: ScratchBuf,
+    fused: ScratchBuf,
+    gated: ScratchBuf,
+    mlp: ScratchBuf,
     /// The rotary angles, shared by every layer with the same frequencies.
     rope: Option<RopeTable>,
-}
-
-impl Scratch {
-    /// The first `len` values of `buf`, growing it (zero-filled) when shorter. Every caller
-    /// overwrites all `len` values before reading them.
-    fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
-        if buf.len() < len {
-            buf.resize(len, 0.0);
-        }
-        &mut buf[..len]
-    }
 }
 
 /// Full-sequence segments, or the last `tail` queries of each sequence over all its keys.

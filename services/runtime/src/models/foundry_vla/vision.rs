@@ -12,6 +12,7 @@
 //! a final LayerNorm on every token. LayerNorm eps is the config's `ln_eps`. The projector is
 //! one bias-free Linear from `dim · f²` to the LLM width after a factor-`f` pixel shuffle.
 
+use crate::alloc::ScratchBuf;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::patch_embed::PatchEmbed;
@@ -62,12 +63,13 @@ impl VitBlock {
     ) {
         let d = cfg.dim;
         let rows = x.len() / d;
-        let normed = sized(&mut scratch.normed, rows * d);
-        self.ln1.forward_into(x, normed);
-        let qkv = sized(&mut scratch.qkv, rows * 3 * d);
-        self.qkv
-            .forward_into(&scratch.normed[..rows * d], rows, qkv);
-        let qkv = &scratch.qkv[..rows * 3 * d];
+        self.ln1.forward_into(x, scratch.normed.sized(rows * d));
+        self.qkv.forward_into(
+            scratch.normed.get(rows * d),
+            rows,
+            scratch.qkv.sized(rows * 3 * d),
+        );
+        let qkv = scratch.qkv.get(rows * 3 * d);
         let view = |offset| RowView {
             data: qkv,
             stride: 3 * d,
@@ -82,21 +84,20 @@ impl VitBlock {
             d / cfg.heads,
             AttentionMask::Bidirectional,
         );
-        let projected = sized(&mut scratch.out, rows * d);
+        let projected = scratch.out.sized(rows * d);
         self.out_proj.forward_into(&attn, rows, projected);
         drop(attn);
         for (a, b) in x.iter_mut().zip(projected.iter()) {
             *a += b;
         }
-        self.ln2
-            .forward_into(x, sized(&mut scratch.normed, rows * d));
-        let hidden = sized(&mut scratch.hidden, rows * cfg.mlp_dim);
+        self.ln2.forward_into(x, scratch.normed.sized(rows * d));
+        let hidden = scratch.hidden.sized(rows * cfg.mlp_dim);
         self.fc1
-            .forward_into(&scratch.normed[..rows * d], rows, hidden);
+            .forward_into(scratch.normed.get(rows * d), rows, hidden);
         fastmath::gelu_tanh(hidden);
-        let projected = sized(&mut scratch.out, rows * d);
+        let projected = scratch.out.sized(rows * d);
         self.fc2
-            .forward_into(&scratch.hidden[..rows * cfg.mlp_dim], rows, projected);
+            .forward_into(scratch.hidden.get(rows * cfg.mlp_dim), rows, projected);
         for (a, b) in x.iter_mut().zip(projected.iter()) {
             *a += b;
         }
@@ -107,18 +108,10 @@ impl VitBlock {
 /// the MLP hidden layer are 19 and 25 MB, which glibc would otherwise zero-fill every block).
 #[derive(Default)]
 struct VitScratch {
-    normed: Vec<f32>,
-    qkv: Vec<f32>,
-    hidden: Vec<f32>,
-    out: Vec<f32>,
-}
-
-/// The first `len` values of `buf`, grown (zero-filled) when shorter; callers overwrite them all.
-fn sized(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
-    if buf.len() < len {
-        buf.resize(len, 0.0);
-    }
-    &mut buf[..len]
+    normed: ScratchBuf,
+    qkv: ScratchBuf,
+    hidden: ScratchBuf,
+    out: ScratchBuf,
 }
 
 /// Images of one request (or one golden sample): `[n, 3, height, width]`.
