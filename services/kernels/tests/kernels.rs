@@ -128,6 +128,21 @@ fn every_available_kernel_matches_the_f64_reference_on_odd_shapes() {
     assert!(!kinds.is_empty());
 }
 
+/// The reference and its error bound for `out = base + product`.
+fn plus_base(prod: &[f64], bound: &[f64], base: &[f32]) -> (Vec<f64>, Vec<f64>) {
+    let want = prod
+        .iter()
+        .zip(base)
+        .map(|(p, c)| p + f64::from(*c))
+        .collect();
+    let bound = bound
+        .iter()
+        .zip(base)
+        .map(|(b, c)| b + f64::from(c.abs()))
+        .collect();
+    (want, bound)
+}
+
 #[test]
 fn accumulate_adds_the_product_to_out() {
     let kinds = available_kernels();
@@ -142,16 +157,7 @@ fn accumulate_adds_the_product_to_out() {
         let w = rng.vec(n * k);
         let base = rng.vec(m * n);
         let (prod, bound) = reference(&a, &w, m, n, k);
-        let want: Vec<f64> = prod
-            .iter()
-            .zip(&base)
-            .map(|(p, c)| p + f64::from(*c))
-            .collect();
-        let bound: Vec<f64> = bound
-            .iter()
-            .zip(&base)
-            .map(|(b, c)| b + f64::from(c.abs()))
-            .collect();
+        let (want, bound) = plus_base(&prod, &bound, &base);
         for &kind in &kinds {
             let packed = PackedWeight::from_f32(&w, n, k, kind).unwrap();
             let mut out = base.clone();
@@ -204,22 +210,10 @@ fn results_do_not_depend_on_where_the_output_lies() {
                     results[0], results[2],
                     "{kind} m={m} n={n} acc={accumulate}"
                 );
-                let want: Vec<f64> = if accumulate {
-                    prod.iter()
-                        .zip(&base)
-                        .map(|(p, c)| p + f64::from(*c))
-                        .collect()
+                let (want, bound) = if accumulate {
+                    plus_base(&prod, &bound, &base)
                 } else {
-                    prod.clone()
-                };
-                let bound: Vec<f64> = if accumulate {
-                    bound
-                        .iter()
-                        .zip(&base)
-                        .map(|(b, c)| b + f64::from(c.abs()))
-                        .collect()
-                } else {
-                    bound.clone()
+                    (prod.clone(), bound.clone())
                 };
                 assert_close(kind, (m, k, n), &results[0], &want, &bound);
             }

@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::golden_dir;
-use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs};
+use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs, MAX_PASS_ROWS};
 use vla_runtime::trace::Trace;
 use vla_runtime::weights::{write_safetensors, NamedTensor, StoreAs, TensorData, WeightFile};
 use vla_runtime::RuntimeError;
@@ -75,6 +75,43 @@ fn prompts_of_different_lengths_are_packed_without_changing_results() {
     assert!(
         differs > 1e-3,
         "the two prompts should give different actions"
+    );
+}
+
+#[test]
+fn a_batch_split_into_passes_gives_each_request_its_result_alone() {
+    // 20 requests of 2 images (256 patches each) and a ~150-token prompt exceed MAX_PASS_ROWS
+    // in both the ViT (10 240 patch rows) and the LLM, so both run in several passes.
+    let Some(dir) = golden_dir("real_geometry") else {
+        return;
+    };
+    let (model, samples) = load(&dir);
+    let batch: Vec<SampleInputs> = (0..20)
+        .map(|i| {
+            let mut s = samples[0].clone();
+            s.noise.iter_mut().for_each(|v| *v *= 1.0 + i as f32 * 0.01);
+            s.pixel_values
+                .iter_mut()
+                .for_each(|v| *v *= 1.0 - i as f32 * 0.02);
+            s
+        })
+        .collect();
+    let rows: usize = batch.len() * batch[0].input_ids.len();
+    assert!(
+        rows > MAX_PASS_ROWS,
+        "the LLM must need several passes ({rows} rows)"
+    );
+    let together = model.generate(&batch, 8, None).unwrap();
+    let per = together.len() / batch.len();
+    for (i, s) in batch.iter().enumerate() {
+        let alone = model.generate(std::slice::from_ref(s), 8, None).unwrap();
+        let d = max_diff(&together[i * per..(i + 1) * per], &alone);
+        assert_eq!(d, 0.0, "request {i}: batched differs from alone");
+    }
+    let differs = max_diff(&together[..per], &together[per..2 * per]);
+    assert!(
+        differs > 0.0,
+        "different inputs should give different actions"
     );
 }
 

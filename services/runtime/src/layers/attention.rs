@@ -253,39 +253,12 @@ mod tests {
     }
 
     #[test]
-    fn matches_the_definition_for_both_masks_and_query_subsets() {
-        let (lk, d) = (7, 4);
-        let k = data(lk * d, 1);
-        let v = data(lk * d, 2);
-        for &(lq, causal) in &[(7, true), (7, false), (1, true), (3, true)] {
-            let q = data(lq * d, 3);
-            let mask = if causal {
-                AttentionMask::Causal
-            } else {
-                AttentionMask::Bidirectional
-            };
-            let seg = Segment {
-                q_start: 0,
-                q_len: lq,
-                k_start: 0,
-                k_len: lk,
-            };
-            let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
-            let want = slow(&q, &k, &v, lq, lk, d, causal);
-            for (g, w) in got.iter().zip(&want) {
-                assert!((g - w).abs() < 1e-5, "lq={lq} causal={causal}: {g} vs {w}");
-            }
-        }
-    }
-
-    #[test]
-    fn both_schedules_match_the_definition() {
-        // Short sequences take the direct schedule, long ones the per-head GEMMs.
-        let d = 8;
-        for lk in [DIRECT_KEYS, DIRECT_KEYS + 9] {
+    fn matches_the_definition_for_both_masks_schedules_and_query_subsets() {
+        // Up to DIRECT_KEYS keys take the direct schedule, longer sequences the per-head GEMMs.
+        for (lk, d) in [(7, 4), (DIRECT_KEYS, 8), (DIRECT_KEYS + 9, 8)] {
             let k = data(lk * d, 1);
             let v = data(lk * d, 2);
-            for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (5, true)] {
+            for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {
                 let q = data(lq * d, 3);
                 let mask = if causal {
                     AttentionMask::Causal

@@ -20,6 +20,7 @@ use crate::{Result, RuntimeError};
 
 use super::config::FoundryVlaConfig;
 use super::transformer::{tail_rows, Taps, Transformer};
+use super::MAX_PASS_ROWS;
 
 /// Longest prompt (in tokens, action token included) the stage accepts.
 pub const MAX_PROMPT_TOKENS: usize = 16384;
@@ -186,14 +187,43 @@ impl LanguageModel {
                 first_layer: first_tap,
                 tail: Some(1),
             };
-            let out = self.transformer.forward(x, &seq_lens, taps, false);
-            interleave(&out.layers, b, d)
+            // Passes of whole prompts, at most MAX_PASS_ROWS rows each (one prompt may be longer).
+            let mut cond = Vec::with_capacity(b * self.cond_dim());
+            let mut rest = x.as_slice();
+            for pass in passes(&seq_lens, MAX_PASS_ROWS) {
+                let rows: usize = seq_lens[pass.clone()].iter().sum();
+                let (rows_x, tail) = rest.split_at(rows * d);
+                rest = tail;
+                let out =
+                    self.transformer
+                        .forward(rows_x.to_vec(), &seq_lens[pass.clone()], taps, false);
+                cond.extend(interleave(&out.layers, pass.len(), d));
+            }
+            cond
         };
         record(&mut trace, |t| {
             t.set("conditioning", vec![b, 1, self.cond_dim()], cond.clone())
         });
         Ok(cond)
     }
+}
+
+/// Consecutive ranges of `lens` whose sums stay within `limit` (a single longer entry makes its
+/// own range).
+fn passes(lens: &[usize], limit: usize) -> Vec<std::ops::Range<usize>> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    while start < lens.len() {
+        let mut end = start + 1;
+        let mut rows = lens[start];
+        while end < lens.len() && rows + lens[end] <= limit {
+            rows += lens[end];
+            end += 1;
+        }
+        out.push(start..end);
+        start = end;
+    }
+    out
 }
 
 /// `[layer][request][dim]` → `[request][layer · dim]` (ascending layers per request).
@@ -205,4 +235,16 @@ fn interleave(layers: &[Vec<f32>], requests: usize, d: usize) -> Vec<f32> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::passes;
+
+    #[test]
+    fn passes_cover_every_prompt_in_order_within_the_limit() {
+        assert_eq!(passes(&[560; 5], 2304), vec![0..4, 4..5]);
+        assert_eq!(passes(&[3000, 10, 10, 2300], 2304), vec![0..1, 1..3, 3..4]);
+        assert_eq!(passes(&[], 2304), Vec::<std::ops::Range<usize>>::new());
+    }
 }

@@ -36,6 +36,15 @@ use crate::trace::Trace;
 use crate::weights::{WeightFile, Weights};
 use crate::{Result, RuntimeError};
 
+/// Most rows the serving path runs through the ViT or the LLM in one pass (9 images of 256
+/// patches, 4 prompts of 560 tokens). Past a few thousand rows a layer's intermediates no
+/// longer fit in cache (the LLM's fused MLP output is rows × 11264 f32: 400 MB for 16
+/// requests) and went to memory and back every layer. Each image and each prompt is computed
+/// independently, so a batch split into passes gives bit-identical results: at batch 16 the
+/// bf16 vision stage went from 787 to 600 ms per request (622 at batch 1) and the LLM from
+/// about 1440 to 1370, with 1 GB less resident.
+pub const MAX_PASS_ROWS: usize = 2304;
+
 /// Key prefix of the VLM backbone in a Foundry-VLA checkpoint.
 pub const BACKBONE_PREFIX: &str = "vision_language_backbone._model";
 

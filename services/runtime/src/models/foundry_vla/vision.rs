@@ -12,6 +12,7 @@
 //! a final LayerNorm on every token. LayerNorm eps is the config's `ln_eps`. The projector is
 //! one bias-free Linear from `dim · f²` to the LLM width after a factor-`f` pixel shuffle.
 
+use super::MAX_PASS_ROWS;
 use crate::alloc::ScratchBuf;
 use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
 use crate::layers::fastmath;
@@ -227,11 +228,10 @@ impl VisionEncoder {
     }
 
     /// Encodes every image of every request in one batch; returns `[Σ n · tokens, llm_dim]`.
-    pub fn forward(
-        &self,
-        requests: &[ImageBatch],
-        mut trace: Option<&mut Trace>,
-    ) -> Result<Vec<f32>> {
+    ///
+    /// Every request is validated before any image is encoded. On the serving path (no trace)
+    /// the images go through the ViT at most [`MAX_PASS_ROWS`] patch rows at a time.
+    pub fn forward(&self, requests: &[ImageBatch], trace: Option<&mut Trace>) -> Result<Vec<f32>> {
         let cfg = &self.cfg;
         let mut pixels = Vec::new();
         let mut n = 0;
@@ -239,11 +239,26 @@ impl VisionEncoder {
             pixels.extend(self.prepare(*images)?);
             n += images.count;
         }
+        if trace.is_some() {
+            return self.encode(&pixels, n, trace);
+        }
+        let image_len = 3 * cfg.img_size * cfg.img_size;
+        let per_chunk = (MAX_PASS_ROWS / cfg.patches()).max(1);
+        let mut out = Vec::with_capacity(n * cfg.tokens_per_image() * self.llm_dim);
+        for chunk in pixels.chunks(per_chunk * image_len) {
+            out.extend(self.encode(chunk, chunk.len() / image_len, None)?);
+        }
+        Ok(out)
+    }
+
+    /// The ViT, pixel shuffle and projection over `n` prepared images.
+    fn encode(&self, pixels: &[f32], n: usize, mut trace: Option<&mut Trace>) -> Result<Vec<f32>> {
+        let cfg = &self.cfg;
         let (side, d, patches) = (cfg.img_size, cfg.dim, cfg.patches());
         record(&mut trace, |t| {
-            t.set("vit_input", vec![n, 3, side, side], pixels.clone())
+            t.set("vit_input", vec![n, 3, side, side], pixels.to_vec())
         });
-        let mut x = self.patch_embedding.forward(&pixels, n, side, side);
+        let mut x = self.patch_embedding.forward(pixels, n, side, side);
         for image in x.chunks_exact_mut(patches * d) {
             for (a, b) in image.iter_mut().zip(&self.position_embedding) {
                 *a += b;
