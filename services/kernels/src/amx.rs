@@ -202,7 +202,7 @@ unsafe fn compute_block(
     let kc_tiles = if row_tiles <= 2 { k_tiles } else { KC_TILES };
     // C tiles live in `out` itself when its tiles are whole, aligned cache lines (rows a
     // multiple of 16, n of 16, `out` 64-byte aligned: the runtime's scratch buffers are) and
-    // wide: the copies through the accumulator were a tenth of the kernel's time. At n = 1024
+    // wide: the copies through the accumulator were 8% of a batch-16 flow-head pass. At n = 1024
     // the 16 rows of a tile, 4 KiB apart, fall into one L1 set and the accumulator stays faster.
     let n = w.n();
     let direct = rows.is_multiple_of(16)

@@ -42,7 +42,7 @@ impl Rope {
         &self.inv_freq
     }
 
-    /// The cos/sin table of positions `0..positions`, for [`Rope::apply_with`].
+    /// The cos/sin table of positions `0..positions`, for [`Rope::apply`].
     pub fn table(&self, positions: usize) -> RopeTable {
         let half = self.inv_freq.len();
         let mut cos = Vec::with_capacity(positions * half);
@@ -63,23 +63,10 @@ impl Rope {
     }
 
     /// Rotates, in place, `heads` head vectors at each column offset of `offsets` per row of `x`
-    /// (row stride `stride`), row `r` being at position `positions[r]`. Builds its own table; a
-    /// stack of layers shares one through [`Rope::apply_with`].
+    /// (row stride `stride`), row `r` being at position `positions[r]`. `table` is one made by
+    /// [`Rope::table`] of a rope with the same frequencies ([`RopeTable::serves`]) covering every
+    /// position, so a stack of layers shares one. Rows are split over the rayon pool.
     pub fn apply(
-        &self,
-        x: &mut [f32],
-        stride: usize,
-        offsets: &[usize],
-        heads: usize,
-        positions: &[usize],
-    ) {
-        let table = self.table(positions.iter().max().map_or(0, |&p| p + 1));
-        self.apply_with(&table, x, stride, offsets, heads, positions);
-    }
-
-    /// [`Rope::apply`] with a table made by [`Rope::table`] of a rope with the same frequencies
-    /// (see [`RopeTable::serves`]) covering every position. Rows are split over the rayon pool.
-    pub fn apply_with(
         &self,
         table: &RopeTable,
         x: &mut [f32],
@@ -145,11 +132,6 @@ impl RopeTable {
                 .zip(&rope.inv_freq)
                 .all(|(a, b)| a.to_bits() == b.to_bits())
     }
-
-    /// Positions covered.
-    pub fn positions(&self) -> usize {
-        self.positions
-    }
 }
 
 #[cfg(test)]
@@ -160,9 +142,9 @@ mod tests {
     fn position_zero_is_identity_and_rotation_preserves_norms() {
         let rope = Rope::with_base(4, 10000.0);
         let mut x = vec![1.0, 2.0, 3.0, 4.0];
-        rope.apply(&mut x, 4, &[0], 1, &[0]);
+        rope.apply(&rope.table(1), &mut x, 4, &[0], 1, &[0]);
         assert_eq!(x, vec![1.0, 2.0, 3.0, 4.0]);
-        rope.apply(&mut x, 4, &[0], 1, &[5]);
+        rope.apply(&rope.table(6), &mut x, 4, &[0], 1, &[5]);
         let norm = |v: &[f32]| v.iter().map(|a| a * a).sum::<f32>();
         assert!((norm(&x) - 30.0).abs() < 1e-4);
         // Rotate-half pairs element j with j + d/2, not with its neighbour.
@@ -177,8 +159,8 @@ mod tests {
         let k0: Vec<f32> = (0..8).map(|i| 1.0 - i as f32 * 0.2).collect();
         let dot_at = |pq, pk| {
             let (mut q, mut k) = (q0.clone(), k0.clone());
-            rope.apply(&mut q, 8, &[0], 1, &[pq]);
-            rope.apply(&mut k, 8, &[0], 1, &[pk]);
+            rope.apply(&rope.table(pq + 1), &mut q, 8, &[0], 1, &[pq]);
+            rope.apply(&rope.table(pk + 1), &mut k, 8, &[0], 1, &[pk]);
             q.iter().zip(&k).map(|(a, b)| a * b).sum::<f32>()
         };
         assert!((dot_at(7, 3) - dot_at(14, 10)).abs() < 1e-4);
@@ -211,7 +193,7 @@ mod tests {
         }
         let table = rope.table(8);
         let mut got = x.clone();
-        rope.apply_with(&table, &mut got, stride, &[0, width], heads, &positions);
+        rope.apply(&table, &mut got, stride, &[0, width], heads, &positions);
         assert_eq!(got, want, "q and k rotated, v untouched");
         assert!(table.serves(&rope));
         assert!(!table.serves(&Rope::with_base(8, 500.0)));

@@ -204,7 +204,7 @@ impl Transformer {
         };
         block
             .rope
-            .apply_with(&rope_table, qkv, 3 * d, &[0, d], self.cfg.heads, positions);
+            .apply(&rope_table, qkv, 3 * d, &[0, d], self.cfg.heads, positions);
         scratch.rope = Some(rope_table);
         let qkv = scratch.qkv.get(rows * 3 * d);
         let view = |offset| RowView {
