@@ -35,6 +35,25 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
+/// Runs `batch` together and every request alone, asserts each request's actions are
+/// bit-identical both ways, and returns the batched actions with one request's length.
+fn assert_batched_equals_alone(
+    model: &FoundryVla,
+    batch: &[SampleInputs],
+    steps: usize,
+) -> (Vec<f32>, usize) {
+    let together = model.generate(batch, steps, None).unwrap();
+    let per = together.len() / batch.len();
+    for (i, s) in batch.iter().enumerate() {
+        let alone = model
+            .generate(std::slice::from_ref(s), steps, None)
+            .unwrap();
+        let d = max_diff(&together[i * per..(i + 1) * per], &alone);
+        assert_eq!(d, 0.0, "request {i}: batched differs from alone");
+    }
+    (together, per)
+}
+
 #[test]
 fn a_batch_of_two_samples_gives_each_the_result_it_gets_alone() {
     let Some(dir) = golden_dir("tiny_concat_bidir") else {
@@ -42,13 +61,7 @@ fn a_batch_of_two_samples_gives_each_the_result_it_gets_alone() {
     };
     let (model, samples) = load(&dir);
     assert_eq!(samples.len(), 2);
-    let together = model.generate(&samples, 10, None).unwrap();
-    let per = together.len() / 2;
-    for (i, s) in samples.iter().enumerate() {
-        let alone = model.generate(std::slice::from_ref(s), 10, None).unwrap();
-        let d = max_diff(&together[i * per..(i + 1) * per], &alone);
-        assert_eq!(d, 0.0, "sample {i}: batched differs from alone");
-    }
+    assert_batched_equals_alone(&model, &samples, 10);
 }
 
 #[test]
@@ -64,13 +77,7 @@ fn prompts_of_different_lengths_are_packed_without_changing_results() {
     short.input_ids.drain(end - 3..end);
     short.noise.iter_mut().for_each(|v| *v = -*v);
     let batch = vec![long.clone(), short.clone(), long.clone()];
-    let together = model.generate(&batch, 8, None).unwrap();
-    let per = together.len() / 3;
-    for (i, s) in batch.iter().enumerate() {
-        let alone = model.generate(std::slice::from_ref(s), 8, None).unwrap();
-        let d = max_diff(&together[i * per..(i + 1) * per], &alone);
-        assert_eq!(d, 0.0, "request {i}: batched differs from alone");
-    }
+    let (together, per) = assert_batched_equals_alone(&model, &batch, 8);
     let differs = max_diff(&together[..per], &together[per..2 * per]);
     assert!(
         differs > 1e-3,
@@ -101,13 +108,7 @@ fn a_batch_split_into_passes_gives_each_request_its_result_alone() {
         rows > MAX_PASS_ROWS,
         "the LLM must need several passes ({rows} rows)"
     );
-    let together = model.generate(&batch, 8, None).unwrap();
-    let per = together.len() / batch.len();
-    for (i, s) in batch.iter().enumerate() {
-        let alone = model.generate(std::slice::from_ref(s), 8, None).unwrap();
-        let d = max_diff(&together[i * per..(i + 1) * per], &alone);
-        assert_eq!(d, 0.0, "request {i}: batched differs from alone");
-    }
+    let (together, per) = assert_batched_equals_alone(&model, &batch, 8);
     let differs = max_diff(&together[..per], &together[per..2 * per]);
     assert!(
         differs > 0.0,
