@@ -89,7 +89,11 @@ fn main() {
         for &m in &rows {
             let flops = 2.0 * m as f64 * n as f64 * k as f64;
             let a = random(m * k);
-            let mut out = vec![0.0f32; m * n];
+            // The output on a cache line, as the runtime's activation buffers are (the AMX
+            // kernel then stores its finished tiles straight into it).
+            let mut out_buf = vec![0.0f32; m * n + 16];
+            let skew = out_buf.as_ptr().align_offset(64);
+            let out = &mut out_buf[skew..skew + m * n];
             let faer_rate = if flops / estimate(None) > MAX_SECONDS_PER_RUN {
                 None
             } else {
@@ -98,7 +102,7 @@ fn main() {
                 Some(
                     flops
                         / time(|| {
-                            let dst = faer::MatMut::from_row_major_slice_mut(&mut out, m, n);
+                            let dst = faer::MatMut::from_row_major_slice_mut(out, m, n);
                             faer::linalg::matmul::matmul(
                                 dst,
                                 faer::Accum::Replace,
@@ -122,7 +126,7 @@ fn main() {
                 } else {
                     let rate = flops
                         / time(|| {
-                            matmul_f32(&a, m, p, &mut out, false).expect("f32 kernel");
+                            matmul_f32(&a, m, p, out, false).expect("f32 kernel");
                         });
                     let ratio = faer_rate.map_or(String::new(), |f| format!(" ({:.2}x)", rate / f));
                     print!(" {:>22}", format!("{:.1}{ratio}", rate / 1e9));
@@ -135,7 +139,7 @@ fn main() {
                 }
                 let mut failed = None;
                 let secs = time(|| {
-                    if let Err(e) = matmul_bf16(&a, m, p, &mut out, false) {
+                    if let Err(e) = matmul_bf16(&a, m, p, out, false) {
                         failed = Some(e);
                     }
                 });

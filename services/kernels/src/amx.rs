@@ -17,8 +17,9 @@
 //!   line: on the development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns
 //!   instead of ~2.5 ns. When `out` guarantees that (64-byte aligned, whole row tiles, `n` a multiple
 //!   of 16 and at least [`DIRECT_MIN_N`]), C lives in `out` itself; otherwise in a per-thread block of
-//!   tiles (row tile `i`, strip `j` at `(i·strips + j)·1 KiB`) for one column block, copied out to
-//!   `out` once at the end (and in first when accumulating). Edges need no special
+//!   tiles (row tile `i`, strip `j` at `(i·strips + j)·1 KiB`) for one column block (copied in first
+//!   when accumulating), whose last k block stores the finished tiles straight into an aligned `out`
+//!   where they are whole and leaves only partial row tiles to be copied out. Edges need no special
 //!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
 //!   clips to `m × n`.
 //! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the whole depth for a single row pair,
@@ -205,10 +206,17 @@ unsafe fn compute_block(
     // wide: the copies through the accumulator were 8% of a batch-16 flow-head pass. At n = 1024
     // the 16 rows of a tile, 4 KiB apart, fall into one L1 set and the accumulator stays faster.
     let n = w.n();
-    let direct = rows.is_multiple_of(16)
-        && n.is_multiple_of(STRIP)
-        && n >= DIRECT_MIN_N
-        && (out as usize).is_multiple_of(64);
+    let whole_lines = n.is_multiple_of(STRIP) && (out as usize).is_multiple_of(64);
+    let direct = rows.is_multiple_of(16) && whole_lines && n >= DIRECT_MIN_N;
+    // Otherwise the last k block still stores its C tiles straight into `out` for every row pair
+    // whose tiles are whole (the store is once per tile, so the set conflicts above do not
+    // matter), and only the remaining rows are copied out of the accumulator: the copy-out was
+    // 15% of a 240 × 1024 × 1024 product.
+    let final_in_out_tiles = match (whole_lines, rows.is_multiple_of(16)) {
+        (false, _) => 0,
+        (true, true) => row_tiles,
+        (true, false) => (rows / 16) & !1,
+    };
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         let block = if direct {
@@ -220,11 +228,18 @@ unsafe fn compute_block(
             // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
             unsafe { block.load_from(out, n, rows, nb) };
         }
+        let in_out = CTiles::in_out(out, n, nb);
         for kb in (0..k_tiles).step_by(kc_tiles) {
             let kcount = kc_tiles.min(k_tiles - kb);
             let load = accumulate || kb > 0;
+            let last_k_block = kb + kcount == k_tiles;
             for ti in (0..row_tiles).step_by(2) {
                 let two_rows = ti + 1 < row_tiles;
+                let target = if last_k_block && ti < final_in_out_tiles {
+                    &in_out
+                } else {
+                    &block
+                };
                 for sj in (nb..ne).step_by(2) {
                     let two_cols = sj + 1 < ne;
                     // The second tile of a pair may lie past the data when that tile is absent; such
@@ -243,6 +258,13 @@ unsafe fn compute_block(
                             block.tile(ti + 1, sj + 1 - nb),
                         ],
                         c_stride: block.stride,
+                        store: [
+                            target.tile(ti, sj - nb),
+                            target.tile(ti, sj + 1 - nb),
+                            target.tile(ti + 1, sj - nb),
+                            target.tile(ti + 1, sj + 1 - nb),
+                        ],
+                        store_stride: target.stride,
                         k_tiles: kcount,
                         load,
                     };
@@ -261,8 +283,8 @@ unsafe fn compute_block(
             }
         }
         if !direct {
-            // SAFETY: as for `load_from`.
-            unsafe { block.store_to(out, n, rows, nb) };
+            // SAFETY: as for `load_from`; rows below `16 · final_in_out_tiles` are already in `out`.
+            unsafe { block.store_to(out, n, 16 * final_in_out_tiles, rows, nb) };
         }
     }
     // SAFETY: releases the tile state configured above; no tile is used after this.
@@ -341,13 +363,13 @@ impl CTiles {
         }
     }
 
-    /// Copies the tiles' valid part back to `out`.
+    /// Copies the tiles' valid part of rows `from_row..rows` back to `out`.
     ///
     /// # Safety
     /// As [`CTiles::load_from`], with `out` writable.
     #[target_feature(enable = "avx512f")]
-    unsafe fn store_to(&self, out: *mut f32, n: usize, rows: usize, s0: usize) {
-        for r in 0..rows {
+    unsafe fn store_to(&self, out: *mut f32, n: usize, from_row: usize, rows: usize, s0: usize) {
+        for r in from_row..rows {
             for j in 0..self.strips {
                 let col0 = (s0 + j) * STRIP;
                 let (src, dst) = (
@@ -376,6 +398,11 @@ struct Micro {
     c: [*mut f32; 4],
     /// Bytes between rows of the C tiles.
     c_stride: usize,
+    /// Where the four tiles are stored at the end: `c` itself, or the same tiles of `out` when
+    /// this is the last k block (see [`compute_block`]).
+    store: [*mut f32; 4],
+    /// Bytes between rows of the stored tiles.
+    store_stride: usize,
     k_tiles: usize,
     load: bool,
 }
@@ -385,7 +412,8 @@ struct Micro {
 ///
 /// # Safety
 /// Tiles configured by [`TileConfig::full_tiles`]; every enabled A/B tile readable as `k_tiles`
-/// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes `c_stride` apart.
+/// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes `c_stride` apart,
+/// every enabled store pointer for 16 rows of 64 bytes `store_stride` apart.
 #[inline(always)]
 unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;
@@ -426,14 +454,15 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
                 }
             }
         }
-        tile_store!("0", c[0], cs);
+        let (st, ss) = (&k.store, k.store_stride);
+        tile_store!("0", st[0], ss);
         if COLS2 {
-            tile_store!("1", c[1], cs);
+            tile_store!("1", st[1], ss);
         }
         if ROWS2 {
-            tile_store!("2", c[2], cs);
+            tile_store!("2", st[2], ss);
             if COLS2 {
-                tile_store!("3", c[3], cs);
+                tile_store!("3", st[3], ss);
             }
         }
     }
