@@ -21,6 +21,7 @@
 
 pub mod alloc;
 pub mod error;
+mod groups;
 pub mod layers;
 pub mod models;
 pub mod noise;

@@ -13,7 +13,7 @@ use common::golden_dir;
 use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs, MAX_PASS_ROWS};
 use vla_runtime::trace::Trace;
 use vla_runtime::weights::{write_safetensors, NamedTensor, StoreAs, TensorData, WeightFile};
-use vla_runtime::RuntimeError;
+use vla_runtime::{Precision, RuntimeError};
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -114,6 +114,38 @@ fn a_batch_split_into_passes_gives_each_request_its_result_alone() {
         differs > 0.0,
         "different inputs should give different actions"
     );
+}
+
+#[test]
+fn a_batch_cut_into_one_group_per_thread_gives_each_request_its_result_alone() {
+    // Three threads cut five requests into groups of 2, 2 and 1, each sampled on its own
+    // thread; alone, each request is one group. The bf16 model too: its kernels take another
+    // path on a one-thread pool.
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
+    let (model, samples) = load(&dir);
+    let batch: Vec<SampleInputs> = (0..5)
+        .map(|i| {
+            let mut s = samples[i % samples.len()].clone();
+            s.noise.iter_mut().for_each(|v| *v *= 1.0 - i as f32 * 0.1);
+            s
+        })
+        .collect();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(3)
+        .build()
+        .unwrap();
+    let bf16 = FoundryVla::load_with(&dir, Precision::Bf16).unwrap();
+    for model in [&model, &bf16] {
+        let (together, per) = pool.install(|| assert_batched_equals_alone(model, &batch, 8));
+        for i in 1..batch.len() {
+            assert!(
+                max_diff(&together[..per], &together[i * per..(i + 1) * per]) > 0.0,
+                "request {i} should differ from request 0"
+            );
+        }
+    }
 }
 
 #[test]

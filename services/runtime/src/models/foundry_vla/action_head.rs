@@ -17,8 +17,11 @@
 //! `condition_encode(time)`, `condition_encode(cond)` (two tokens, time first).
 //!
 //! Requests are batched across robots: every step runs one packed head pass for all of them,
-//! which is why this stage gains the most from batching (a few dozen tokens per request).
+//! which is why this stage gains the most from batching (a few dozen tokens per request). The
+//! batch is cut into one group of requests per thread, each sampled on its own thread
+//! ([`crate::groups`]), instead of splitting every one of the head's small products.
 
+use crate::groups::run_groups;
 use crate::layers::Linear;
 use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
@@ -155,7 +158,7 @@ impl ActionHead {
         &self,
         requests: &[FlowInput],
         steps: usize,
-        mut trace: Option<&mut Trace>,
+        trace: Option<&mut Trace>,
     ) -> Result<Vec<f32>> {
         let c = &self.cfg;
         if steps == 0 || steps >= c.num_timesteps {
@@ -167,6 +170,24 @@ impl ActionHead {
         for (i, r) in requests.iter().enumerate() {
             self.check(i, r)?;
         }
+        if trace.is_none() {
+            // A traced run is one group: the trace records the batch's tensors as a whole.
+            let groups = run_groups(requests.len(), |range| {
+                self.sample_checked(&requests[range], steps, None)
+            });
+            return Ok(groups.concat());
+        }
+        Ok(self.sample_checked(requests, steps, trace))
+    }
+
+    /// [`sample`](Self::sample) for requests already checked, on the calling thread's pool.
+    fn sample_checked(
+        &self,
+        requests: &[FlowInput],
+        steps: usize,
+        mut trace: Option<&mut Trace>,
+    ) -> Vec<f32> {
+        let c = &self.cfg;
         let b = requests.len();
         let (t_len, a, dh) = (c.horizon(), c.action_dim, c.head.dim);
         let (p_len, n_cond, cond_dim) = (c.proprio_steps(), c.cond_tokens(), c.cond_dim());
@@ -273,7 +294,7 @@ impl ActionHead {
         record(&mut trace, |t| {
             t.set("actions_final", vec![b, t_len, a], x.clone())
         });
-        Ok(x)
+        x
     }
 }
 
