@@ -78,12 +78,32 @@ pub fn attention(
     head_dim: usize,
     mask: AttentionMask,
 ) -> Vec<f32> {
-    let width = heads * head_dim;
     let total_q: usize = segments.iter().map(|s| s.q_len).sum();
+    let mut out = vec![0.0; total_q * heads * head_dim];
+    attention_into(q, k, v, segments, heads, head_dim, mask, &mut out);
+    out
+}
+
+/// Like [`attention`], writing every value of `out` (`[Σ q_len, heads·head_dim]`).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_into(
+    q: RowView,
+    k: RowView,
+    v: RowView,
+    segments: &[Segment],
+    heads: usize,
+    head_dim: usize,
+    mask: AttentionMask,
+    out: &mut [f32],
+) {
+    let width = heads * head_dim;
     let scale = 1.0 / (head_dim as f32).sqrt();
-    let mut out = vec![0.0; total_q * width];
+    debug_assert_eq!(
+        out.len(),
+        segments.iter().map(|s| s.q_len).sum::<usize>() * width
+    );
     let mut blocks = Vec::with_capacity(segments.len());
-    let mut rest = out.as_mut_slice();
+    let mut rest = out;
     for seg in segments {
         let (block, tail) = rest.split_at_mut(seg.q_len * width);
         blocks.push((*seg, block));
@@ -109,7 +129,6 @@ pub fn attention(
             }
         }
     });
-    out
 }
 
 /// Which keys query `i` of `lq` may see among `lk` (queries aligned to the end of the keys).

@@ -29,7 +29,7 @@ use crate::weights::Weights;
 use crate::{Result, RuntimeError};
 
 use super::config::{FoundryVlaConfig, StepConditioning};
-use super::transformer::{Taps, Transformer};
+use super::transformer::{Scratch, Taps, Transformer};
 
 /// One request's flow-stage input.
 #[derive(Clone, Copy, Debug)]
@@ -224,6 +224,7 @@ impl ActionHead {
         });
         let seq_lens = vec![seq; b];
         let (lo, hi) = c.clamp;
+        let mut scratch = Scratch::default();
         for &step_t in &ts {
             let time_row = &self.time_encoding[step_t * cond_dim..(step_t + 1) * cond_dim];
             let cond_in: Vec<f32> = match c.conditioning {
@@ -254,7 +255,9 @@ impl ActionHead {
                     first_layer: 0,
                     tail: None,
                 };
-                let out = self.transformer.forward(input, &seq_lens, taps, true);
+                let out = self
+                    .transformer
+                    .forward_in(input, &seq_lens, taps, true, &mut scratch);
                 if let Some(normed) = &out.post_embed {
                     tr.push("step_head_post_embed_norm", &[b, seq, dh], normed);
                 }
@@ -270,7 +273,9 @@ impl ActionHead {
                     first_layer: c.head.layers - 1,
                     tail: Some(t_len),
                 };
-                let mut out = self.transformer.forward(input, &seq_lens, taps, false);
+                let mut out =
+                    self.transformer
+                        .forward_in(input, &seq_lens, taps, false, &mut scratch);
                 out.layers.pop().unwrap_or_default()
             };
             let velocity = self.output_layer.forward(&last, b * t_len);

@@ -13,7 +13,7 @@
 //! rows alone; keys and values still cover the whole sequence.
 
 use crate::alloc::ScratchBuf;
-use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::attention::{attention_into, AttentionMask, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::rope::RopeTable;
 use crate::layers::{LayerNorm, Linear, Rope};
@@ -129,10 +129,23 @@ impl Transformer {
     /// Runs packed sequences `x` (`[Σ seq_lens, dim]`) through every block.
     pub fn forward(
         &self,
+        x: Vec<f32>,
+        seq_lens: &[usize],
+        taps: Taps,
+        keep_post_embed: bool,
+    ) -> TransformerOutput {
+        self.forward_in(x, seq_lens, taps, keep_post_embed, &mut Scratch::default())
+    }
+
+    /// [`forward`](Self::forward) with its intermediates in `scratch`, which a caller running
+    /// many passes of the same shapes (the flow head's sampler steps) keeps from one to the next.
+    pub fn forward_in(
+        &self,
         mut x: Vec<f32>,
         seq_lens: &[usize],
         taps: Taps,
         keep_post_embed: bool,
+        scratch: &mut Scratch,
     ) -> TransformerOutput {
         let d = self.cfg.dim;
         let mut out = TransformerOutput::default();
@@ -145,25 +158,19 @@ impl Transformer {
         let positions: Vec<usize> = seq_lens.iter().flat_map(|&len| 0..len).collect();
         let full: Vec<Segment> = segments(seq_lens, None);
         let n_layers = self.layers.len();
-        let mut scratch = Scratch::default();
         for (i, block) in self.layers.iter().enumerate() {
             let last = i + 1 == n_layers;
             match taps.tail {
                 Some(n) if last => {
                     let tail_segments = segments(seq_lens, Some(n));
-                    let y = self.block_forward(
-                        block,
-                        &x,
-                        &positions,
-                        &full,
-                        &tail_segments,
-                        &mut scratch,
-                    );
+                    let y =
+                        self.block_forward(block, &x, &positions, &full, &tail_segments, scratch);
                     out.layers.push(y);
                     return out;
                 }
                 _ => {
-                    x = self.block_forward(block, &x, &positions, &full, &full, &mut scratch);
+                    let y = self.block_forward(block, &x, &positions, &full, &full, scratch);
+                    scratch.spare = std::mem::replace(&mut x, y);
                 }
             }
             if i >= taps.first_layer {
@@ -227,7 +234,9 @@ impl Transformer {
         } else {
             AttentionMask::Bidirectional
         };
-        let attn = attention(
+        let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
+        let n = q_rows * d;
+        attention_into(
             view(0),
             view(d),
             view(2 * d),
@@ -235,21 +244,24 @@ impl Transformer {
             self.cfg.heads,
             self.cfg.head_dim(),
             mask,
+            scratch.attn.sized(n),
         );
-        let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
-        let mut y = block.out_proj.forward(&attn, q_rows);
-        drop(attn);
-        // Residual: the query rows of x, in segment order.
-        let mut r = 0;
-        for s in &segs {
-            for row in s.q_start..s.q_start + s.q_len {
-                for c in 0..d {
-                    y[r * d + c] += x[row * d + c];
-                }
-                r += 1;
-            }
+        let proj = scratch.proj.sized(n);
+        block
+            .out_proj
+            .forward_into(scratch.attn.get(n), q_rows, proj);
+        // Residual: the query rows of x, in segment order, plus the projection, written into
+        // the next layer's input (the buffer the layer before last returned).
+        let mut y = std::mem::take(&mut scratch.spare);
+        y.clear();
+        y.reserve(n);
+        let query_rows = segs
+            .iter()
+            .flat_map(|s| x[s.q_start * d..(s.q_start + s.q_len) * d].chunks_exact(d));
+        for (row, p) in query_rows.zip(proj.chunks_exact(d)) {
+            y.extend(row.iter().zip(p).map(|(a, b)| a + b));
         }
-        let (f, n) = (self.cfg.ffn_dim, q_rows * d);
+        let f = self.cfg.ffn_dim;
         block.ffn_norm.forward_into(&y, scratch.normed.sized(n));
         block.w12.forward_into(
             scratch.normed.get(n),
@@ -275,14 +287,21 @@ impl Transformer {
 /// A forward pass's intermediates, kept from one layer to the next: every layer of a stack has
 /// the same shapes, so after the first one nothing is allocated or zero-filled again (at
 /// 560 rows the fused MLP alone is 25 MB, which glibc would otherwise clear on every layer),
-/// and the rotary angles are computed once.
-#[derive(Default)]
-struct Scratch {
+/// and the rotary angles are computed once. Kept across passes of the same shapes
+/// ([`Transformer::forward_in`]), not even the first layer allocates: the flow head's sampler
+/// runs on one thread per group of requests, and glibc's per-thread arenas handed each step's
+/// freed buffers back to the kernel, to be faulted in and cleared again the next step.
+#[derive(Debug, Default)]
+pub struct Scratch {
     normed: ScratchBuf,
     qkv: ScratchBuf,
+    attn: ScratchBuf,
+    proj: ScratchBuf,
     fused: ScratchBuf,
     gated: ScratchBuf,
     mlp: ScratchBuf,
+    /// The buffer the next block writes its output into (the one before last's input).
+    spare: Vec<f32>,
     /// The rotary angles, shared by every layer with the same frequencies.
     rope: Option<RopeTable>,
 }
