@@ -24,12 +24,15 @@
 //!   call per 15 × 15 product cost far more than the arithmetic there (they were a tenth of the
 //!   flow head at batch 16).
 //! - **long sequences** (the LLM's prompt, the ViT): each head is a nested rayon task whose
-//!   `q·kᵀ` and `p·v` run on faer; the score matrix of one head is the only thing materialised.
+//!   `q·kᵀ` and `p·v` run on faer in blocks of 64 query positions, each block against only the
+//!   keys it may see; one block's scores are the only thing materialised.
 
 use rayon::prelude::*;
 
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+
 use super::fastmath::{self, KeyRows};
-use super::linear::matmul_transposed;
 
 /// Which keys a query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -187,6 +190,19 @@ fn gather(view: RowView, start: usize, len: usize, col: usize, head_dim: usize) 
     out
 }
 
+/// Query positions per block of the long-sequence schedule.
+const QUERY_BLOCK: usize = 64;
+
+/// One head of one long segment, queries in blocks of [`QUERY_BLOCK`] positions, each block
+/// against only the keys its last query may see: under a causal mask the upper triangle (half of
+/// a prompt's scores) is never computed.
+///
+/// Blocks are cut at fixed key positions (queries sit at the end of the keys), so a query's block
+/// has the same keys whether the segment holds every query (the traced path) or only the last few
+/// (the serving path's last layer), and [`rows_times`] computes each row independently of the
+/// others: a row's products have the same shapes on both paths and its result depends on its
+/// position alone (batching changes nothing either). The products run on this task's thread: the
+/// heads are already spread over the pool.
 #[allow(clippy::too_many_arguments)]
 fn head_attention(
     q: RowView,
@@ -203,21 +219,61 @@ fn head_attention(
     let qh = gather(q, seg.q_start, lq, col, head_dim);
     let kh = gather(k, seg.k_start, lk, col, head_dim);
     let vh = gather(v, seg.k_start, lk, col, head_dim);
-    let mut scores = vec![0.0; lq * lk];
-    matmul_transposed(&qh, lq, head_dim, &kh, lk, &mut scores, false);
-    for (i, row) in scores.chunks_exact_mut(lk).enumerate() {
-        fastmath::softmax_prefix(row, visible_keys(mask, i, lq, lk), scale);
-    }
-    // out = P · V, computed as P · (Vᵀ)ᵀ so the one product routine serves both.
-    let mut vt = vec![0.0; head_dim * lk];
-    for (j, row) in vh.chunks_exact(head_dim).enumerate() {
-        for (d, &x) in row.iter().enumerate() {
-            vt[d * lk + j] = x;
-        }
-    }
+    let first_position = lk.saturating_sub(lq);
     let mut out = vec![0.0; lq * head_dim];
-    matmul_transposed(&scores, lq, lk, &vt, head_dim, &mut out, false);
+    let mut scores = Vec::new();
+    let mut i0 = 0;
+    while i0 < lq {
+        let block_end = ((first_position + i0) / QUERY_BLOCK + 1) * QUERY_BLOCK;
+        let i1 = (block_end - first_position).min(lq);
+        let rows = i1 - i0;
+        let keys = visible_keys(mask, i1 - 1, lq, lk);
+        if keys > 0 {
+            scores.clear();
+            scores.resize(rows * keys, 0.0);
+            let key_rows = MatRef::from_row_major_slice(&kh[..keys * head_dim], keys, head_dim);
+            rows_times(
+                &qh[i0 * head_dim..i1 * head_dim],
+                rows,
+                key_rows.transpose(),
+                &mut scores,
+            );
+            for (r, row) in scores.chunks_exact_mut(keys).enumerate() {
+                fastmath::softmax_prefix(row, visible_keys(mask, i0 + r, lq, lk), scale);
+            }
+            let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
+            rows_times(
+                &scores,
+                rows,
+                values,
+                &mut out[i0 * head_dim..i1 * head_dim],
+            );
+        }
+        i0 = i1;
+    }
     out
+}
+
+/// `out[m × n] = a[m × k] · b[k × n]` on this thread, every row computed the same way whatever
+/// `m` is: faer's blocked kernel does that for m ≥ 2 but sends a lone row down a matrix-vector
+/// path with another summation order, so a lone row is computed as the first of two.
+fn rows_times(a: &[f32], m: usize, b: MatRef<'_, f32>, out: &mut [f32]) {
+    let (k, n) = (b.nrows(), b.ncols());
+    if m == 1 {
+        let twice: Vec<f32> = a.iter().chain(a).copied().collect();
+        let mut out2 = vec![0.0; 2 * n];
+        rows_times(&twice, 2, b, &mut out2);
+        out.copy_from_slice(&out2[..n]);
+        return;
+    }
+    matmul(
+        MatMut::from_row_major_slice_mut(out, m, n),
+        Accum::Replace,
+        MatRef::from_row_major_slice(a, m, k),
+        b,
+        1.0f32,
+        Par::Seq,
+    );
 }
 
 #[cfg(test)]
@@ -273,8 +329,9 @@ mod tests {
 
     #[test]
     fn matches_the_definition_for_both_masks_schedules_and_query_subsets() {
-        // Up to DIRECT_KEYS keys take the direct schedule, longer sequences the per-head GEMMs.
-        for (lk, d) in [(7, 4), (DIRECT_KEYS, 8), (DIRECT_KEYS + 9, 8)] {
+        // Up to DIRECT_KEYS keys take the direct schedule, longer sequences the per-head GEMMs
+        // in query blocks (150 keys: three of them).
+        for (lk, d) in [(7, 4), (DIRECT_KEYS, 8), (DIRECT_KEYS + 9, 8), (150, 8)] {
             let k = data(lk * d, 1);
             let v = data(lk * d, 2);
             for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {
@@ -297,6 +354,51 @@ mod tests {
                         (g - w).abs() < 1e-5,
                         "lk={lk} lq={lq} causal={causal}: {g} vs {w}"
                     );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_last_queries_alone_equal_the_same_rows_of_the_whole_sequence_bit_for_bit() {
+        // The serving path's last layer asks for the last few queries only; the query blocks are
+        // cut at the same key positions either way, so those rows must not change at all.
+        let d = 64;
+        let noise = |n: usize, seed: u64| -> Vec<f32> {
+            (0..n as u64)
+                .map(|i| {
+                    let h = (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ seed;
+                    ((h >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+                })
+                .collect()
+        };
+        for lk in [DIRECT_KEYS + 9, 150, 600] {
+            let (k, v, q) = (noise(lk * d, 1), noise(lk * d, 2), noise(lk * d, 3));
+            for mask in [AttentionMask::Causal, AttentionMask::Bidirectional] {
+                let whole = Segment {
+                    q_start: 0,
+                    q_len: lk,
+                    k_start: 0,
+                    k_len: lk,
+                };
+                let all = attention(
+                    plain(&q, d),
+                    plain(&k, d),
+                    plain(&v, d),
+                    &[whole],
+                    1,
+                    d,
+                    mask,
+                );
+                for tail in [1, 2, 20, 64, lk - 1] {
+                    let seg = Segment {
+                        q_start: lk - tail,
+                        q_len: tail,
+                        ..whole
+                    };
+                    let got =
+                        attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
+                    assert_eq!(got, all[(lk - tail) * d..], "lk={lk} tail={tail} {mask:?}");
                 }
             }
         }
