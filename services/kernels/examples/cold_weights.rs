@@ -1,0 +1,133 @@
+//! What streaming the weights from memory costs a bf16 product loop, against the same loop with
+//! weights that stay in the last-level cache.
+//!
+//! Run: `cargo run --release -p vla-kernels --example cold_weights [-- --m 120 --threads 1]`
+//!
+//! Times Foundry-VLA-1.7B's flow-head layer — its four products (`in_proj` 1024→3072, `out_proj`
+//! 1024→1024, `w12` 1024→5632, `w3` 2816→1024) at `m` rows — 24 times per round, once over 24
+//! distinct layers (614 MB of bf16 weights, as the head's sampler step reads them) and once over
+//! one layer repeated (26 MB, cache-resident after the first round), on the best kernel, in the
+//! same process. Prints each loop's time per round, its rate, and the ratio of the two: the
+//! share of a sampler step's product time that is the weight stream.
+
+use std::time::Instant;
+use vla_kernels::{best_kernel, detection_report, matmul_bf16, PackedWeight};
+
+/// The flow head's Linear shapes, as (k = in features, n = out features).
+const SHAPES: [(usize, usize); 4] = [(1024, 3072), (1024, 1024), (1024, 5632), (2816, 1024)];
+/// Layers of the head.
+const LAYERS: usize = 24;
+/// Timed rounds per loop; the fastest is reported.
+const ROUNDS: usize = 5;
+
+fn main() {
+    let (m, threads) = match parse_args() {
+        Ok(v) => v,
+        Err(msg) => {
+            eprintln!("cold_weights: {msg}\nusage: cold_weights [--m ROWS] [--threads N]");
+            std::process::exit(2);
+        }
+    };
+    let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(pool) => pool,
+        Err(e) => {
+            eprintln!("cold_weights: thread pool: {e}");
+            std::process::exit(1);
+        }
+    };
+    println!("{}", detection_report());
+    let kind = best_kernel();
+    let mut seed = 0x2545_F491_4F6C_DD1Du64;
+    let mut random = move |len: usize| -> Vec<f32> {
+        (0..len)
+            .map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 7;
+                seed ^= seed << 17;
+                ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect()
+    };
+    let layers: Vec<Vec<PackedWeight>> = (0..LAYERS)
+        .map(|_| {
+            SHAPES
+                .iter()
+                .map(|&(k, n)| PackedWeight::from_f32(&random(n * k), n, k, kind))
+                .collect::<Result<_, _>>()
+        })
+        .collect::<Result<_, _>>()
+        .unwrap_or_else(|e| {
+            eprintln!("cold_weights: packing failed: {e}");
+            std::process::exit(1);
+        });
+    let inputs: Vec<Vec<f32>> = SHAPES.iter().map(|&(k, _)| random(m * k)).collect();
+    // Outputs on a cache line, as the runtime's activation buffers are.
+    let mut buffers: Vec<Vec<f32>> = SHAPES.iter().map(|&(_, n)| vec![0.0; m * n + 16]).collect();
+    let flops = LAYERS as f64
+        * SHAPES
+            .iter()
+            .map(|&(k, n)| 2.0 * (m * k * n) as f64)
+            .sum::<f64>();
+    let weight_mb = layers[0].iter().map(PackedWeight::bytes).sum::<usize>() as f64 / 1e6;
+
+    let mut run = |distinct: usize| -> f64 {
+        pool.install(|| {
+            (0..=ROUNDS)
+                .map(|_| {
+                    let start = Instant::now();
+                    for layer in 0..LAYERS {
+                        for (i, w) in layers[layer % distinct].iter().enumerate() {
+                            let out = &mut buffers[i];
+                            let skew = out.as_ptr().align_offset(64);
+                            let out = &mut out[skew..skew + m * w.n()];
+                            if let Err(e) = matmul_bf16(&inputs[i], m, w, out, false) {
+                                eprintln!("cold_weights: product failed: {e}");
+                                std::process::exit(1);
+                            }
+                        }
+                    }
+                    start.elapsed().as_secs_f64()
+                })
+                // The first round of the one-layer loop brings its weights into the cache.
+                .skip(1)
+                .fold(f64::INFINITY, f64::min)
+        })
+    };
+    let cold = run(LAYERS);
+    let warm = run(1);
+    println!("{kind}, m = {m}, {threads} thread(s); one layer's weights {weight_mb:.1} MB");
+    for (name, secs, distinct) in [
+        ("24 distinct layers", cold, LAYERS),
+        ("1 layer x 24", warm, 1),
+    ] {
+        println!(
+            "{name:>20}: {:7.1} ms per round, {:6.0} GFLOP/s ({:.0} MB of weights)",
+            secs * 1e3,
+            flops / secs / 1e9,
+            weight_mb * distinct as f64
+        );
+    }
+    println!(
+        "weights from memory: {:.2}x the time of cache-resident ones",
+        cold / warm
+    );
+}
+
+fn parse_args() -> Result<(usize, usize), String> {
+    let (mut m, mut threads) = (120, rayon::current_num_threads());
+    let mut args = std::env::args().skip(1);
+    while let Some(flag) = args.next() {
+        let value = args.next().ok_or_else(|| format!("{flag} needs a value"))?;
+        let number = value
+            .parse::<usize>()
+            .ok()
+            .filter(|&v| v > 0)
+            .ok_or_else(|| format!("{flag} takes a positive number, got {value:?}"))?;
+        match flag.as_str() {
+            "--m" => m = number,
+            "--threads" => threads = number,
+            other => return Err(format!("unknown flag {other}")),
+        }
+    }
+    Ok((m, threads))
+}
