@@ -7,8 +7,8 @@
 //! contiguous group per thread, each run start to finish on its own thread with no
 //! synchronisation at all. The groups run the same layers at the same pace, so the weight
 //! stream one of them pulls from memory is still in the shared L3 cache when the others read it
-//! (flow head, bf16: batch 2 split one request per core was no slower than both cores sharing
-//! every product, 408 against 415 ms; batch 4 and 16 were 13% and 12% faster split).
+//! (flow head, bf16: batches of 4 and 16 were 11% and 14% faster split; the flow head says
+//! where it does not pay).
 //!
 //! Inside a group every product and elementwise step runs on that group's single thread: each
 //! group is installed in its own one-thread rayon pool, so the kernels see one thread and take
@@ -57,11 +57,17 @@ pub(crate) fn split(items: usize, groups: usize) -> Vec<Range<usize>> {
         .collect()
 }
 
-/// Runs `work` over `0..items` cut into one group per thread of the current rayon pool, each
-/// group on its own thread with a one-thread rayon context, and returns the results in group
-/// order. With one thread or one item, `work(0..items)` runs here.
-pub(crate) fn run_groups<T: Send>(items: usize, work: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
-    let ranges = split(items, rayon::current_num_threads());
+/// Runs `work` over `0..items` cut into one group per thread of the current rayon pool (fewer
+/// where a group would get less than `min_per_group` items), each group on its own thread with a
+/// one-thread rayon context, and returns the results in group order. With a single group,
+/// `work(0..items)` runs here, on the caller's pool.
+pub(crate) fn run_groups<T: Send>(
+    items: usize,
+    min_per_group: usize,
+    work: impl Fn(Range<usize>) -> T + Sync,
+) -> Vec<T> {
+    let groups = rayon::current_num_threads().min(items / min_per_group.max(1));
+    let ranges = split(items, groups);
     if ranges.len() <= 1 {
         return vec![work(0..items)];
     }
@@ -108,13 +114,18 @@ mod tests {
             .build()
             .unwrap();
         let results = pool.install(|| {
-            run_groups(7, |range| {
+            run_groups(7, 2, |range| {
                 let names = std::thread::current().name().map(str::to_owned);
                 (range, rayon::current_num_threads(), names)
             })
         });
         let ranges: Vec<_> = results.iter().map(|r| r.0.clone()).collect();
         assert_eq!(ranges, vec![0..3, 3..5, 5..7]);
+        // At least three items per group: two groups.
+        let sizes = pool.install(|| run_groups(7, 3, |range| range.len()));
+        assert_eq!(sizes, vec![4, 3]);
+        let alone = pool.install(|| run_groups(5, 3, |_| rayon::current_num_threads()));
+        assert_eq!(alone, vec![3], "one group runs on the caller's pool");
         for (g, (_, threads, name)) in results.iter().enumerate() {
             assert_eq!(*threads, 1, "group {g} sees a one-thread pool");
             assert_eq!(name.as_deref(), Some(format!("vla-group-{g}").as_str()));

@@ -118,9 +118,10 @@ fn a_batch_split_into_passes_gives_each_request_its_result_alone() {
 
 #[test]
 fn a_batch_cut_into_one_group_per_thread_gives_each_request_its_result_alone() {
-    // Three threads cut five requests into groups of 2, 2 and 1, each sampled on its own
-    // thread; alone, each request is one group. The bf16 model too: its kernels take another
-    // path on a one-thread pool.
+    // Three threads cut a bf16 batch of five requests into two groups (3 and 2: at least two
+    // requests each), each sampled on its own thread, whose kernels then take their one-thread
+    // path; alone, each request is one group on the pool. The f32 model never splits: the same
+    // must hold there through the pool's own column split.
     let Some(dir) = golden_dir("tiny_add_causal") else {
         return;
     };

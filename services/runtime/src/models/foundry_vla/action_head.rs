@@ -18,8 +18,9 @@
 //!
 //! Requests are batched across robots: every step runs one packed head pass for all of them,
 //! which is why this stage gains the most from batching (a few dozen tokens per request). The
-//! batch is cut into one group of requests per thread, each sampled on its own thread
-//! ([`crate::groups`]), instead of splitting every one of the head's small products.
+//! bf16 batch is cut into one group of requests per thread (at least two requests each), each
+//! sampled on its own thread ([`crate::groups`]), instead of splitting every one of the head's
+//! small products.
 
 use crate::groups::run_groups;
 use crate::layers::Linear;
@@ -30,6 +31,11 @@ use crate::{Result, RuntimeError};
 
 use super::config::{FoundryVlaConfig, StepConditioning};
 use super::transformer::{Scratch, Taps, Transformer};
+
+/// Fewest requests a thread samples on its own ([`crate::groups`]): one request per core was
+/// 3% slower than both cores sharing each product at batch 2; two per core was 11% faster at
+/// batch 4 (and 14% at batch 16, eight per core).
+const MIN_REQUESTS_PER_GROUP: usize = 2;
 
 /// One request's flow-stage input.
 #[derive(Clone, Copy, Debug)]
@@ -170,9 +176,11 @@ impl ActionHead {
         for (i, r) in requests.iter().enumerate() {
             self.check(i, r)?;
         }
-        if trace.is_none() {
-            // A traced run is one group: the trace records the batch's tensors as a whole.
-            let groups = run_groups(requests.len(), |range| {
+        // bf16 only: the f32 weights are twice the bytes, and every group streaming all of them
+        // made f32 batches of 4 20% slower than splitting each product's columns. A traced run
+        // is one group: the trace records the batch's tensors as a whole.
+        if trace.is_none() && self.precision() == Precision::Bf16 {
+            let groups = run_groups(requests.len(), MIN_REQUESTS_PER_GROUP, |range| {
                 self.sample_checked(&requests[range], steps, None)
             });
             return Ok(groups.concat());
