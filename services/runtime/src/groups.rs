@@ -5,10 +5,11 @@
 //! dozen fork-joins per layer, each waking the other core from its futex sleep, and every
 //! elementwise step is one more. Requests are independent, so a batch can instead be cut into one
 //! contiguous group per thread, each run start to finish on its own thread with no
-//! synchronisation at all. The groups run the same layers at the same pace, so the weight
-//! stream one of them pulls from memory is still in the shared L3 cache when the others read it
-//! (flow head, bf16: batches of 4 and 16 were 11% and 14% faster split; the flow head says
-//! where it does not pay).
+//! synchronisation at all. Every group reads every weight, but the groups run the same layers
+//! at the same pace and the reads largely hit what another core just fetched: the bf16 flow head
+//! at batch 2 split one request per core took 348 ms against 336 with both cores sharing each
+//! product, where twice the memory traffic would have cost far more. Batches of 4 and 16 were
+//! 11% and 14% faster split; the flow head says where splitting does not pay.
 //!
 //! Inside a group every product and elementwise step runs on that group's single thread: each
 //! group is installed in its own one-thread rayon pool, so the kernels see one thread and take

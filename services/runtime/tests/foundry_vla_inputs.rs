@@ -10,7 +10,10 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::golden_dir;
-use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs, MAX_PASS_ROWS};
+use vla_runtime::models::foundry_vla::transformer::{Scratch, Taps, Transformer};
+use vla_runtime::models::foundry_vla::{
+    weights_path, FoundryVla, FoundryVlaConfig, SampleInputs, MAX_PASS_ROWS,
+};
 use vla_runtime::trace::Trace;
 use vla_runtime::weights::{write_safetensors, NamedTensor, StoreAs, TensorData, WeightFile};
 use vla_runtime::{Precision, RuntimeError};
@@ -147,6 +150,40 @@ fn a_batch_cut_into_one_group_per_thread_gives_each_request_its_result_alone() {
             );
         }
     }
+}
+
+#[test]
+fn a_transformer_scratch_reused_for_longer_sequences_gives_fresh_results() {
+    // The flow head keeps one scratch across its sampler steps; a scratch that served shorter
+    // sequences (a rotary table too short, buffers too small) must still give exactly what a
+    // fresh pass gives.
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
+    let cfg = FoundryVlaConfig::from_dir(&dir).unwrap();
+    let file = WeightFile::open(&weights_path(&dir)).unwrap();
+    let root = file.weights().unwrap();
+    let head = Transformer::load(&root.pp("transformer"), &cfg.head).unwrap();
+    let d = cfg.head.dim;
+    let input = |rows: usize, seed: usize| -> Vec<f32> {
+        (0..rows * d)
+            .map(|i| (((i * 7919 + seed * 104_729) % 1999) as f32 - 999.0) / 999.0)
+            .collect()
+    };
+    let taps = Taps {
+        first_layer: 0,
+        tail: None,
+    };
+    let mut scratch = Scratch::default();
+    let short = head.forward_in(input(6, 1), &[3, 3], taps, false, &mut scratch);
+    assert_eq!(
+        short.layers,
+        head.forward(input(6, 1), &[3, 3], taps, false).layers
+    );
+    let long = head.forward_in(input(20, 2), &[9, 11], taps, false, &mut scratch);
+    let fresh = head.forward(input(20, 2), &[9, 11], taps, false);
+    assert_eq!(long.layers.len(), cfg.head.layers);
+    assert_eq!(long.layers, fresh.layers);
 }
 
 #[test]

@@ -123,6 +123,16 @@ pub struct RopeTable {
 }
 
 impl RopeTable {
+    /// Positions the table holds angles for (`0..len()`).
+    pub fn len(&self) -> usize {
+        self.positions
+    }
+
+    /// Whether the table holds no position.
+    pub fn is_empty(&self) -> bool {
+        self.positions == 0
+    }
+
     /// Whether the table was built from `rope`'s frequencies (bit for bit).
     pub fn serves(&self, rope: &Rope) -> bool {
         self.inv_freq.len() == rope.inv_freq.len()

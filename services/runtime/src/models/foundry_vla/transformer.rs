@@ -203,11 +203,12 @@ impl Transformer {
         block
             .in_proj
             .forward_into(scratch.normed.get(rows * d), rows, qkv);
+        // The scratch may come from a pass over shorter sequences: reuse its angles only when
+        // they reach this pass's last position.
+        let needed = positions.iter().max().map_or(0, |&p| p + 1);
         let rope_table = match scratch.rope.take() {
-            Some(table) if table.serves(&block.rope) => table,
-            _ => block
-                .rope
-                .table(positions.iter().max().map_or(0, |&p| p + 1)),
+            Some(table) if table.serves(&block.rope) && table.len() >= needed => table,
+            _ => block.rope.table(needed),
         };
         block
             .rope
