@@ -269,8 +269,9 @@ unsafe fn compute_block(
                         load,
                     };
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
-                    // flags enable, and so do the C tiles (in `out`: whole tiles inside its rows and
-                    // columns; in the accumulator: 1 KiB each, 64-byte aligned).
+                    // flags enable, and so do the C and store tiles (in `out`: whole tiles inside its
+                    // rows, below `16 · final_in_out_tiles` for stores, and inside this call's strips;
+                    // in the accumulator: 1 KiB each, 64-byte aligned).
                     unsafe {
                         match (two_rows, two_cols) {
                             (true, true) => micro::<true, true>(&ops),
