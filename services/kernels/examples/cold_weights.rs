@@ -10,6 +10,8 @@
 //! same process. Prints each loop's time per round, its rate, and the ratio of the two: the
 //! share of a sampler step's product time that is the weight stream.
 
+mod common;
+
 use std::time::Instant;
 use vla_kernels::{best_kernel, detection_report, matmul_bf16, PackedWeight};
 
@@ -37,17 +39,7 @@ fn main() {
     };
     println!("{}", detection_report());
     let kind = best_kernel();
-    let mut seed = 0x2545_F491_4F6C_DD1Du64;
-    let mut random = move |len: usize| -> Vec<f32> {
-        (0..len)
-            .map(|_| {
-                seed ^= seed << 13;
-                seed ^= seed >> 7;
-                seed ^= seed << 17;
-                ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    };
+    let mut random = common::uniform_values(0x2545_F491_4F6C_DD1D);
     let layers: Vec<Vec<PackedWeight>> = (0..LAYERS)
         .map(|_| {
             SHAPES

@@ -10,6 +10,8 @@
 //! to faer. Each entry is the best of several runs within a ~0.4 s budget. Combinations estimated to
 //! need more than [`MAX_SECONDS_PER_RUN`] per product are skipped and say so.
 
+mod common;
+
 use std::time::Instant;
 use vla_kernels::{
     available_kernels, detection_report, f32_kernel_available, matmul_bf16, matmul_f32, KernelKind,
@@ -43,17 +45,7 @@ fn main() {
     println!("{}", detection_report());
     println!("rayon threads: {}", rayon::current_num_threads());
     let kinds = available_kernels();
-    let mut seed = 0x1234_5678_9ABC_DEF0u64;
-    let mut random = move |len: usize| -> Vec<f32> {
-        (0..len)
-            .map(|_| {
-                seed ^= seed << 13;
-                seed ^= seed >> 7;
-                seed ^= seed << 17;
-                ((seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
-    };
+    let mut random = common::uniform_values(0x1234_5678_9ABC_DEF0);
 
     let packed_f32 = f32_kernel_available();
     print!("{:>12} {:>5} {:>10}", "k x n", "m", "faer f32");
