@@ -21,11 +21,11 @@
 
 pub mod alloc;
 pub mod error;
-mod groups;
 pub mod layers;
 pub mod models;
 pub mod noise;
 pub mod precision;
+mod team;
 pub mod trace;
 pub mod weights;
 

@@ -120,35 +120,40 @@ fn a_batch_split_into_passes_gives_each_request_its_result_alone() {
 }
 
 #[test]
-fn a_batch_cut_into_one_group_per_thread_gives_each_request_its_result_alone() {
-    // Three threads cut a bf16 batch of five requests into two groups (3 and 2: at least two
-    // requests each), each sampled on its own thread, whose kernels then take their one-thread
-    // path; alone, each request is one group on the pool. The f32 model never splits: the same
-    // must hold there through the pool's own column split.
+fn each_request_gets_its_result_alone_whether_its_batch_runs_as_a_team_or_in_groups() {
+    // Loaded on two threads, the flow head is split into two shards. Ten requests (five per
+    // thread) run as two groups, each thread computing both shards for its own requests; three
+    // requests, and every request alone, run as a team, each thread computing its shard for all
+    // of them. All must give every request the same bits, in both precisions.
     let Some(dir) = golden_dir("tiny_add_causal") else {
         return;
     };
-    let (model, samples) = load(&dir);
-    let batch: Vec<SampleInputs> = (0..5)
+    let samples = SampleInputs::read_batch(&dir.join("inputs.safetensors"), None).unwrap();
+    let batch: Vec<SampleInputs> = (0..10)
         .map(|i| {
             let mut s = samples[i % samples.len()].clone();
-            s.noise.iter_mut().for_each(|v| *v *= 1.0 - i as f32 * 0.1);
+            s.noise.iter_mut().for_each(|v| *v *= 1.0 - i as f32 * 0.05);
             s
         })
         .collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(3)
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
         .build()
         .unwrap();
-    let bf16 = FoundryVla::load_with(&dir, Precision::Bf16).unwrap();
-    for model in [&model, &bf16] {
-        let (together, per) = pool.install(|| assert_batched_equals_alone(model, &batch, 8));
+    for precision in [Precision::F32, Precision::Bf16] {
+        let model = two
+            .install(|| FoundryVla::load_with(&dir, precision))
+            .unwrap();
+        assert_eq!(model.head.team_size(), 2, "{precision:?}");
+        let (together, per) = assert_batched_equals_alone(&model, &batch, 8);
         for i in 1..batch.len() {
             assert!(
                 max_diff(&together[..per], &together[i * per..(i + 1) * per]) > 0.0,
                 "request {i} should differ from request 0"
             );
         }
+        let (three, _) = assert_batched_equals_alone(&model, &batch[..3], 8);
+        assert_eq!(max_diff(&three, &together[..3 * per]), 0.0, "{precision:?}");
     }
 }
 

@@ -18,6 +18,7 @@
 //! [`matmul_transposed`]; the bf16 kernels block and thread over rows and columns but never
 //! change one element's summation order with `m`), so batching never changes a result.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use faer::{Accum, MatMut, MatRef, Par};
@@ -229,6 +230,72 @@ impl Linear {
         Ok(Linear {
             weight: Weight::Bf16(Arc::new(packed)),
             ..self
+        })
+    }
+
+    /// The layer cut down to the output features `outputs` (concatenated in order) and the input
+    /// features `inputs`, in the same precision and for the same kernel; values are copied
+    /// exactly. This is how a team of threads divides a product between its members
+    /// ([`crate::team`]): whole output features to one member, or a share of the reduction to
+    /// each, whose partial results the team then adds.
+    pub fn select(&self, outputs: &[Range<usize>], inputs: Range<usize>) -> Result<Self> {
+        let (n, k) = (self.out_features, self.in_features);
+        let bad = outputs.iter().chain([&inputs]).any(|r| r.start > r.end)
+            || outputs.iter().any(|r| r.end > n)
+            || inputs.end > k;
+        if bad {
+            return Err(RuntimeError::config(
+                format!("Linear({k}→{n})"),
+                format!("cannot select outputs {outputs:?} and inputs {inputs:?}"),
+            ));
+        }
+        let n_sel: usize = outputs.iter().map(|r| r.len()).sum();
+        let k_sel = inputs.len();
+        fn pick<T: Copy>(
+            w: &[T],
+            k: usize,
+            outputs: &[Range<usize>],
+            inputs: &Range<usize>,
+        ) -> Vec<T> {
+            outputs
+                .iter()
+                .flat_map(|rows| rows.clone())
+                .flat_map(|row| {
+                    w[row * k + inputs.start..row * k + inputs.end]
+                        .iter()
+                        .copied()
+                })
+                .collect()
+        }
+        let kernel_err = |source| RuntimeError::Kernel {
+            key: format!("Linear({k}→{n}) selection"),
+            source,
+        };
+        let weight = match &self.weight {
+            Weight::F32(w) => Weight::f32(pick(w, k, outputs, &inputs), n_sel, k_sel),
+            Weight::F32Packed(p) => {
+                Weight::f32(pick(&p.to_f32(), k, outputs, &inputs), n_sel, k_sel)
+            }
+            Weight::Bf16(p) => PackedWeight::from_bf16(
+                &pick(&p.to_bf16(), k, outputs, &inputs),
+                n_sel,
+                k_sel,
+                p.kind(),
+            )
+            .map(|p| Weight::Bf16(Arc::new(p))),
+        }
+        .map_err(kernel_err)?;
+        let bias = self.bias.as_ref().map(|b| {
+            outputs
+                .iter()
+                .flat_map(|r| b[r.clone()].iter().copied())
+                .collect()
+        });
+        Ok(Linear {
+            weight,
+            bias,
+            in_features: k_sel,
+            out_features: n_sel,
         })
     }
 

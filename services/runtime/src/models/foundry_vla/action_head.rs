@@ -18,11 +18,14 @@
 //!
 //! Requests are batched across robots: every step runs one packed head pass for all of them,
 //! which is why this stage gains the most from batching (a few dozen tokens per request). The
-//! bf16 batch is cut into one group of requests per thread (at least two requests each), each
-//! sampled on its own thread ([`crate::groups`]), instead of splitting every one of the head's
-//! small products.
+//! sampler runs on a team of threads, one per core ([`crate::team`]): each holds a share of the
+//! head transformer's heads and MLP units ([`ShardedTransformer`]), so each step streams every
+//! weight from memory once, without a fork-join per product. Large batches are instead cut into
+//! one group of requests per thread, each group computing every shard itself; both ways run
+//! the same products and sums, so a request's result does not depend on which one its batch took.
 
-use crate::groups::run_groups;
+use std::sync::Mutex;
+
 use crate::layers::Linear;
 use crate::precision::{KernelKind, Precision};
 use crate::trace::{record, Trace};
@@ -30,12 +33,17 @@ use crate::weights::Weights;
 use crate::{Result, RuntimeError};
 
 use super::config::{FoundryVlaConfig, StepConditioning};
+use super::sharded::Share;
+use super::sharded::{Partials, ShardedTransformer};
 use super::transformer::{Scratch, Taps, Transformer};
+use crate::team::{lock, run_groups, run_team};
 
-/// Fewest requests a thread samples on its own ([`crate::groups`]): one request per core was
-/// 3% slower than both cores sharing each product at batch 2; two per core was 11% faster at
-/// batch 4 (and 14% at batch 16, eight per core).
-const MIN_REQUESTS_PER_GROUP: usize = 2;
+/// Fewest requests per thread for which groups of requests beat a team: the partial sums a team
+/// exchanges grow with the rows while the weight stream it saves does not. The bf16 head on two
+/// cores, team against groups, back to back: batch 8 584–603 ms against 649–696, batch 12
+/// 893–908 against 830–836, batch 16 1017–1024 against 970–1010 (batch 1: 211–222 ms as a
+/// team, 275–283 ms before teams, when both cores split every product).
+const MIN_REQUESTS_PER_GROUP: usize = 5;
 
 /// One request's flow-stage input.
 #[derive(Clone, Copy, Debug)]
@@ -68,7 +76,7 @@ pub struct ActionHead {
     proprioception_encode: Linear,
     action_encode: Linear,
     output_layer: Linear,
-    transformer: Transformer,
+    transformer: ShardedTransformer,
 }
 
 impl ActionHead {
@@ -89,7 +97,11 @@ impl ActionHead {
             )?,
             action_encode: Linear::load(&vb.pp("action_encode"), cfg.action_dim, dh, true)?,
             output_layer: Linear::load(&vb.pp("output_layer"), dh, cfg.action_dim, true)?,
-            transformer: Transformer::load(&vb.pp("transformer"), &cfg.head)?,
+            // One shard per thread of the pool the model is loaded in.
+            transformer: ShardedTransformer::new(
+                Transformer::load(&vb.pp("transformer"), &cfg.head)?,
+                rayon::current_num_threads(),
+            )?,
             cfg: cfg.clone(),
         })
     }
@@ -97,6 +109,11 @@ impl ActionHead {
     /// The precision the stage's products run in.
     pub fn precision(&self) -> Precision {
         self.output_layer.precision()
+    }
+
+    /// Threads a sampler run uses: the members of its team, or its groups of requests.
+    pub fn team_size(&self) -> usize {
+        self.transformer.members()
     }
 
     /// The bf16 kernel in use (`None` in f32).
@@ -176,23 +193,48 @@ impl ActionHead {
         for (i, r) in requests.iter().enumerate() {
             self.check(i, r)?;
         }
-        // bf16 only: the f32 weights are twice the bytes, and every group streaming all of them
-        // made f32 batches of 4 20% slower than splitting each product's columns. A traced run
-        // is one group: the trace records the batch's tensors as a whole.
-        if trace.is_none() && self.precision() == Precision::Bf16 {
-            let groups = run_groups(requests.len(), MIN_REQUESTS_PER_GROUP, |range| {
-                self.sample_checked(&requests[range], steps, None)
-            });
+        let members = self.transformer.members();
+        // A traced run is one team: the trace records the batch's tensors as a whole.
+        if trace.is_none() && requests.len() >= MIN_REQUESTS_PER_GROUP * members {
+            let groups = run_groups(requests.len(), members, |range| {
+                let partials = Partials::new(members);
+                self.sample_checked(Share::All, &partials, &requests[range], steps, false, None)
+            })?;
             return Ok(groups.concat());
         }
-        Ok(self.sample_checked(requests, steps, trace))
+        let partials = Partials::new(members);
+        // Member 0 records the trace: every member holds the whole state.
+        let traced = trace.is_some();
+        let trace = Mutex::new(trace);
+        let mut results = run_team(members, |member| {
+            let trace = if member.index() == 0 {
+                lock(&trace).take()
+            } else {
+                None
+            };
+            self.sample_checked(
+                Share::Member(member),
+                &partials,
+                requests,
+                steps,
+                traced,
+                trace,
+            )
+        })?;
+        Ok(results.swap_remove(0))
     }
 
-    /// [`sample`](Self::sample) for requests already checked, on the calling thread's pool.
+    /// [`sample`](Self::sample) for requests already checked, computing the shards of `share`;
+    /// `traced` runs every layer in full (as every member of a traced team must), and `trace`,
+    /// when given, records it.
+    #[allow(clippy::too_many_arguments)]
     fn sample_checked(
         &self,
+        share: Share,
+        partials: &Partials,
         requests: &[FlowInput],
         steps: usize,
+        traced: bool,
         mut trace: Option<&mut Trace>,
     ) -> Vec<f32> {
         let c = &self.cfg;
@@ -253,37 +295,48 @@ impl ActionHead {
                 input.extend_from_slice(&proprio_tokens[r * p_len * dh..(r + 1) * p_len * dh]);
                 input.extend_from_slice(&action_tokens[r * t_len * dh..(r + 1) * t_len * dh]);
             }
-            let last = if let Some(tr) = trace.as_deref_mut() {
+            // Every member of a traced team taps every layer, whichever of them records.
+            let taps = if traced {
+                Taps {
+                    first_layer: 0,
+                    tail: None,
+                }
+            } else {
+                Taps {
+                    first_layer: c.head.layers - 1,
+                    tail: Some(t_len),
+                }
+            };
+            if let Some(tr) = trace.as_deref_mut() {
                 tr.push("time_embedding_rows", &[cond_dim], time_row);
                 tr.push("step_cond_tokens", &[b, n_cond, dh], &cond_tokens);
                 tr.push("step_action_tokens", &[b, t_len, dh], &action_tokens);
                 tr.push("step_head_input", &[b, seq, dh], &input);
                 tr.push("step_x_in", &[b, t_len, a], &x);
-                let taps = Taps {
-                    first_layer: 0,
-                    tail: None,
-                };
-                let out = self
-                    .transformer
-                    .forward_in(input, &seq_lens, taps, true, &mut scratch);
-                if let Some(normed) = &out.post_embed {
-                    tr.push("step_head_post_embed_norm", &[b, seq, dh], normed);
-                }
+            }
+            let mut out = self.transformer.forward_in(
+                share,
+                partials,
+                input,
+                &seq_lens,
+                taps,
+                traced,
+                &mut scratch,
+            );
+            let last = if traced {
                 let layers = out.layers.len();
-                tr.push(
-                    "step_head_layer_outputs",
-                    &[layers, b, seq, dh],
-                    &out.layers.concat(),
-                );
+                if let Some(tr) = trace.as_deref_mut() {
+                    if let Some(normed) = &out.post_embed {
+                        tr.push("step_head_post_embed_norm", &[b, seq, dh], normed);
+                    }
+                    tr.push(
+                        "step_head_layer_outputs",
+                        &[layers, b, seq, dh],
+                        &out.layers.concat(),
+                    );
+                }
                 super::transformer::tail_rows(&out.layers[layers - 1], &seq_lens, t_len, dh)
             } else {
-                let taps = Taps {
-                    first_layer: c.head.layers - 1,
-                    tail: Some(t_len),
-                };
-                let mut out =
-                    self.transformer
-                        .forward_in(input, &seq_lens, taps, false, &mut scratch);
                 out.layers.pop().unwrap_or_default()
             };
             let velocity = self.output_layer.forward(&last, b * t_len);

@@ -21,6 +21,7 @@ pub mod action_head;
 pub mod config;
 pub mod init;
 pub mod llm;
+pub mod sharded;
 pub mod transformer;
 pub mod vision;
 

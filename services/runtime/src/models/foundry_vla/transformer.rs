@@ -26,13 +26,13 @@ use super::config::TransformerConfig;
 /// One pre-norm block.
 #[derive(Clone, Debug)]
 pub struct Block {
-    attention_norm: LayerNorm,
-    in_proj: Linear,
-    out_proj: Linear,
-    rope: Rope,
-    ffn_norm: LayerNorm,
-    w12: Linear,
-    w3: Linear,
+    pub(super) attention_norm: LayerNorm,
+    pub(super) in_proj: Linear,
+    pub(super) out_proj: Linear,
+    pub(super) rope: Rope,
+    pub(super) ffn_norm: LayerNorm,
+    pub(super) w12: Linear,
+    pub(super) w3: Linear,
 }
 
 impl Block {
@@ -74,9 +74,9 @@ pub struct TransformerOutput {
 /// The transformer stack.
 #[derive(Clone, Debug)]
 pub struct Transformer {
-    cfg: TransformerConfig,
-    post_embed_norm: Option<LayerNorm>,
-    layers: Vec<Block>,
+    pub(super) cfg: TransformerConfig,
+    pub(super) post_embed_norm: Option<LayerNorm>,
+    pub(super) layers: Vec<Block>,
 }
 
 impl Transformer {
@@ -141,128 +141,59 @@ impl Transformer {
     /// many passes of the same shapes (the flow head's sampler steps) keeps from one to the next.
     pub fn forward_in(
         &self,
-        mut x: Vec<f32>,
+        x: Vec<f32>,
         seq_lens: &[usize],
         taps: Taps,
         keep_post_embed: bool,
         scratch: &mut Scratch,
     ) -> TransformerOutput {
-        let d = self.cfg.dim;
-        let mut out = TransformerOutput::default();
-        if let Some(norm) = &self.post_embed_norm {
-            x = norm.forward(&x);
-            if keep_post_embed {
-                out.post_embed = Some(x.clone());
-            }
-        }
-        let positions: Vec<usize> = seq_lens.iter().flat_map(|&len| 0..len).collect();
-        let full: Vec<Segment> = segments(seq_lens, None);
-        let n_layers = self.layers.len();
-        for (i, block) in self.layers.iter().enumerate() {
-            let last = i + 1 == n_layers;
-            match taps.tail {
-                Some(n) if last => {
-                    let tail_segments = segments(seq_lens, Some(n));
-                    let y =
-                        self.block_forward(block, &x, &positions, &full, &tail_segments, scratch);
-                    out.layers.push(y);
-                    return out;
-                }
-                _ => {
-                    let y = self.block_forward(block, &x, &positions, &full, &full, scratch);
-                    scratch.spare = std::mem::replace(&mut x, y);
-                }
-            }
-            if i >= taps.first_layer {
-                out.layers.push(match taps.tail {
-                    Some(n) => tail_rows(&x, seq_lens, n, d),
-                    None => x.clone(),
-                });
-            }
-        }
-        out
+        let stack = Stack {
+            dim: self.cfg.dim,
+            layers: self.layers.len(),
+            post_embed_norm: self.post_embed_norm.as_ref(),
+        };
+        stack.run(
+            x,
+            seq_lens,
+            taps,
+            keep_post_embed,
+            scratch,
+            |i, x, rows, scratch| self.block_forward(&self.layers[i], x, rows, scratch),
+        )
     }
 
-    /// One block; queries (and the rows returned) are those of `q_segments`. Intermediates
+    /// One block; queries (and the rows returned) are those of `rows.queries`. Intermediates
     /// live in `scratch`, reused from layer to layer (see [`Scratch`]).
     fn block_forward(
         &self,
         block: &Block,
         x: &[f32],
-        positions: &[usize],
-        full: &[Segment],
-        q_segments: &[Segment],
+        rows: &LayerRows,
         scratch: &mut Scratch,
     ) -> Vec<f32> {
-        let d = self.cfg.dim;
-        let rows = positions.len();
+        let (d, f) = (self.cfg.dim, self.cfg.ffn_dim);
+        let n_rows = rows.positions.len();
         block
             .attention_norm
-            .forward_into(x, scratch.normed.sized(rows * d));
-        let qkv = scratch.qkv.sized(rows * 3 * d);
-        block
-            .in_proj
-            .forward_into(scratch.normed.get(rows * d), rows, qkv);
-        // The scratch may come from a pass over shorter sequences: reuse its angles only when
-        // they reach this pass's last position.
-        let needed = positions.iter().max().map_or(0, |&p| p + 1);
-        let rope_table = match scratch.rope.take() {
-            Some(table) if table.serves(&block.rope) && table.len() >= needed => table,
-            _ => block.rope.table(needed),
-        };
-        block
-            .rope
-            .apply(&rope_table, qkv, 3 * d, &[0, d], self.cfg.heads, positions);
-        scratch.rope = Some(rope_table);
-        let qkv = scratch.qkv.get(rows * 3 * d);
-        let view = |offset| RowView {
-            data: qkv,
-            stride: 3 * d,
-            offset,
-        };
-        let segs: Vec<Segment> = q_segments
-            .iter()
-            .zip(full)
-            .map(|(q, kv)| Segment {
-                q_start: q.q_start,
-                q_len: q.q_len,
-                k_start: kv.k_start,
-                k_len: kv.k_len,
-            })
-            .collect();
-        let mask = if self.cfg.causal {
-            AttentionMask::Causal
-        } else {
-            AttentionMask::Bidirectional
-        };
-        let q_rows: usize = segs.iter().map(|s| s.q_len).sum();
-        let n = q_rows * d;
-        attention_into(
-            view(0),
-            view(d),
-            view(2 * d),
-            &segs,
-            self.cfg.heads,
-            self.cfg.head_dim(),
-            mask,
-            scratch.attn.sized(n),
+            .forward_into(x, scratch.normed.sized(n_rows * d));
+        block.in_proj.forward_into(
+            scratch.normed.get(n_rows * d),
+            n_rows,
+            scratch.qkv.sized(n_rows * 3 * d),
         );
+        let n = rows.q_rows * d;
+        attend(&self.cfg, &block.rope, self.cfg.heads, rows, scratch);
         let proj = scratch.proj.sized(n);
         block
             .out_proj
-            .forward_into(scratch.attn.get(n), q_rows, proj);
+            .forward_into(scratch.attn.get(n), rows.q_rows, proj);
         // Residual: the query rows of x, in segment order, plus the projection, written into
         // the next layer's input (the buffer the layer before last returned).
-        let mut y = std::mem::take(&mut scratch.spare);
-        y.clear();
-        y.reserve(n);
-        let query_rows = segs
-            .iter()
-            .flat_map(|s| x[s.q_start * d..(s.q_start + s.q_len) * d].chunks_exact(d));
-        for (row, p) in query_rows.zip(proj.chunks_exact(d)) {
-            y.extend(row.iter().zip(p).map(|(a, b)| a + b));
+        let mut y = query_rows(x, rows, d, std::mem::take(&mut scratch.spare));
+        for (a, b) in y.iter_mut().zip(proj.iter()) {
+            *a += b;
         }
-        let f = self.cfg.ffn_dim;
+        let q_rows = rows.q_rows;
         block.ffn_norm.forward_into(&y, scratch.normed.sized(n));
         block.w12.forward_into(
             scratch.normed.get(n),
@@ -285,6 +216,140 @@ impl Transformer {
     }
 }
 
+/// The layer loop every stack shares: the post-embedding norm, each block in turn, the taps.
+pub(super) struct Stack<'a> {
+    pub(super) dim: usize,
+    pub(super) layers: usize,
+    pub(super) post_embed_norm: Option<&'a LayerNorm>,
+}
+
+impl Stack<'_> {
+    /// Runs `block(layer, input, rows, scratch)` for every layer; the last one computes only the
+    /// tail rows when the taps ask for them.
+    pub(super) fn run(
+        &self,
+        mut x: Vec<f32>,
+        seq_lens: &[usize],
+        taps: Taps,
+        keep_post_embed: bool,
+        scratch: &mut Scratch,
+        mut block: impl FnMut(usize, &[f32], &LayerRows, &mut Scratch) -> Vec<f32>,
+    ) -> TransformerOutput {
+        let d = self.dim;
+        let mut out = TransformerOutput::default();
+        if let Some(norm) = self.post_embed_norm {
+            x = norm.forward(&x);
+            if keep_post_embed {
+                out.post_embed = Some(x.clone());
+            }
+        }
+        let every_row = LayerRows::new(seq_lens, None);
+        for i in 0..self.layers {
+            let last = i + 1 == self.layers;
+            match taps.tail {
+                Some(n) if last => {
+                    out.layers
+                        .push(block(i, &x, &LayerRows::new(seq_lens, Some(n)), scratch));
+                    return out;
+                }
+                _ => {
+                    let y = block(i, &x, &every_row, scratch);
+                    scratch.spare = std::mem::replace(&mut x, y);
+                }
+            }
+            if i >= taps.first_layer {
+                out.layers.push(match taps.tail {
+                    Some(n) => tail_rows(&x, seq_lens, n, d),
+                    None => x.clone(),
+                });
+            }
+        }
+        out
+    }
+}
+
+/// Which rows one layer reads and computes.
+pub(super) struct LayerRows {
+    /// Position of every input row in its sequence.
+    pub(super) positions: Vec<usize>,
+    /// Each sequence's queries (all rows, or its tail) over all its keys.
+    pub(super) segments: Vec<Segment>,
+    /// Query rows in all.
+    pub(super) q_rows: usize,
+}
+
+impl LayerRows {
+    fn new(seq_lens: &[usize], tail: Option<usize>) -> Self {
+        let segments = segments(seq_lens, tail);
+        LayerRows {
+            positions: seq_lens.iter().flat_map(|&len| 0..len).collect(),
+            q_rows: segments.iter().map(|s| s.q_len).sum(),
+            segments,
+        }
+    }
+}
+
+/// Rotary embedding and attention for `heads` heads over the `[rows, 3·heads·head_dim]` q/k/v
+/// projection in `scratch.qkv`, written to `scratch.attn` (`[q_rows, heads·head_dim]`).
+pub(super) fn attend(
+    cfg: &TransformerConfig,
+    rope: &Rope,
+    heads: usize,
+    rows: &LayerRows,
+    scratch: &mut Scratch,
+) {
+    let width = heads * cfg.head_dim();
+    let n_rows = rows.positions.len();
+    let qkv = scratch.qkv.sized(n_rows * 3 * width);
+    // The scratch may come from a pass over shorter sequences: reuse its angles only when
+    // they reach this pass's last position.
+    let needed = rows.positions.iter().max().map_or(0, |&p| p + 1);
+    let rope_table = match scratch.rope.take() {
+        Some(table) if table.serves(rope) && table.len() >= needed => table,
+        _ => rope.table(needed),
+    };
+    rope.apply(
+        &rope_table,
+        qkv,
+        3 * width,
+        &[0, width],
+        heads,
+        &rows.positions,
+    );
+    scratch.rope = Some(rope_table);
+    let qkv = scratch.qkv.get(n_rows * 3 * width);
+    let view = |offset| RowView {
+        data: qkv,
+        stride: 3 * width,
+        offset,
+    };
+    let mask = if cfg.causal {
+        AttentionMask::Causal
+    } else {
+        AttentionMask::Bidirectional
+    };
+    attention_into(
+        view(0),
+        view(width),
+        view(2 * width),
+        &rows.segments,
+        heads,
+        cfg.head_dim(),
+        mask,
+        scratch.attn.sized(rows.q_rows * width),
+    );
+}
+
+/// The query rows of `x` (`[rows, d]`), in segment order, copied into `into` (reused storage).
+pub(super) fn query_rows(x: &[f32], rows: &LayerRows, d: usize, mut into: Vec<f32>) -> Vec<f32> {
+    into.clear();
+    into.reserve(rows.q_rows * d);
+    for s in &rows.segments {
+        into.extend_from_slice(&x[s.q_start * d..(s.q_start + s.q_len) * d]);
+    }
+    into
+}
+
 /// A forward pass's intermediates, kept from one layer to the next: every layer of a stack has
 /// the same shapes, so after the first one nothing is allocated or zero-filled again (at
 /// 560 rows the fused MLP alone is 25 MB, which glibc would otherwise clear on every layer),
@@ -294,17 +359,17 @@ impl Transformer {
 /// freed buffers back to the kernel, to be faulted in and cleared again the next step.
 #[derive(Debug, Default)]
 pub struct Scratch {
-    normed: ScratchBuf,
-    qkv: ScratchBuf,
-    attn: ScratchBuf,
-    proj: ScratchBuf,
-    fused: ScratchBuf,
-    gated: ScratchBuf,
-    mlp: ScratchBuf,
+    pub(super) normed: ScratchBuf,
+    pub(super) qkv: ScratchBuf,
+    pub(super) attn: ScratchBuf,
+    pub(super) proj: ScratchBuf,
+    pub(super) fused: ScratchBuf,
+    pub(super) gated: ScratchBuf,
+    pub(super) mlp: ScratchBuf,
     /// The buffer the next block writes its output into (the one before last's input).
-    spare: Vec<f32>,
+    pub(super) spare: Vec<f32>,
     /// The rotary angles, shared by every layer with the same frequencies.
-    rope: Option<RopeTable>,
+    pub(super) rope: Option<RopeTable>,
 }
 
 /// Full-sequence segments, or the last `tail` queries of each sequence over all its keys.
