@@ -27,7 +27,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 
 use crate::alloc::ScratchBuf;
-use crate::layers::fastmath;
+use crate::layers::{fastmath, LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
 use crate::team::{lock, Member};
 use crate::Result;
@@ -44,16 +44,18 @@ struct Shard {
     heads: usize,
     /// MLP hidden units of this member.
     hidden: usize,
-    in_proj: crate::layers::Linear,
-    out_proj: crate::layers::Linear,
-    w12: crate::layers::Linear,
-    w3: crate::layers::Linear,
+    in_proj: Linear,
+    out_proj: Linear,
+    w12: Linear,
+    w3: Linear,
 }
 
 /// A block: the norms and rotary embedding every member runs, and one shard per member.
 #[derive(Clone, Debug)]
 struct ShardedBlock {
-    block: Block,
+    attention_norm: LayerNorm,
+    rope: Rope,
+    ffn_norm: LayerNorm,
     shards: Vec<Shard>,
 }
 
@@ -61,7 +63,7 @@ struct ShardedBlock {
 #[derive(Clone, Debug)]
 pub struct ShardedTransformer {
     cfg: TransformerConfig,
-    post_embed_norm: Option<crate::layers::LayerNorm>,
+    post_embed_norm: Option<LayerNorm>,
     layers: Vec<ShardedBlock>,
     members: usize,
 }
@@ -124,7 +126,20 @@ impl ShardedTransformer {
                         })
                     })
                     .collect::<Result<_>>()?;
-                Ok(ShardedBlock { block, shards })
+                // The whole projections are dropped here, block by block: the split model never
+                // holds more than one block's weights twice.
+                let Block {
+                    attention_norm,
+                    rope,
+                    ffn_norm,
+                    ..
+                } = block;
+                Ok(ShardedBlock {
+                    attention_norm,
+                    rope,
+                    ffn_norm,
+                    shards,
+                })
             })
             .collect::<Result<_>>()?;
         Ok(ShardedTransformer {
@@ -205,7 +220,7 @@ impl ShardedTransformer {
         rows: &LayerRows,
         scratch: &mut Scratch,
     ) -> Vec<f32> {
-        let (d, block) = (self.cfg.dim, &layer.block);
+        let (d, block) = (self.cfg.dim, layer);
         let (n_rows, q_rows) = (rows.positions.len(), rows.q_rows);
         let n = q_rows * d;
         let shards = share.shards(self.members);

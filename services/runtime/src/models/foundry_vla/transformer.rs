@@ -162,7 +162,7 @@ impl Transformer {
         )
     }
 
-    /// One block; queries (and the rows returned) are those of `rows.queries`. Intermediates
+    /// One block; queries (and the rows returned) are those of `rows.segments`. Intermediates
     /// live in `scratch`, reused from layer to layer (see [`Scratch`]).
     fn block_forward(
         &self,
