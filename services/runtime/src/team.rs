@@ -8,13 +8,14 @@
 //! weight. A team does neither: each member holds a slice of every weight (whole attention heads
 //! and MLP columns, [`crate::layers::Linear::select`]), so each weight byte is read once per step
 //! by one core, and the members meet only where a block's partial results are summed, twice per
-//! layer, at a [`Member::sync`] that spins briefly before it sleeps.
+//! layer, at a [`Member::sync`] that spins briefly before it sleeps. The bf16 head at batch 1
+//! took 211–222 ms this way against 275–283 ms with every product split over the pool.
 //!
-//! The exchange of partial sums costs what the single weight stream saves once a batch has a
-//! few hundred rows (the flow head at batch 16: 1.02 s as a team against 0.97–1.01 s as groups),
-//! so large batches are instead cut into one group of requests per thread ([`run_groups`]), each
-//! sampled start to finish on its own thread with no synchronisation at all; every group then
-//! streams every weight, largely hitting what another core just fetched.
+//! The exchange of partial sums (each member reads the others' from their cores' caches) costs
+//! what the single weight stream saves once a batch has a few hundred rows (the flow head at
+//! batch 16: 1.02 s as a team against 0.97–1.01 s as groups), so large batches are instead cut
+//! into one group of requests per thread ([`run_groups`]), each sampled start to finish on its
+//! own thread with no synchronisation at all, and each streaming every weight itself.
 //!
 //! Members and groups run on their own threads inside one-thread rayon pools, so the kernels
 //! see one thread and take their serial path.

@@ -4,7 +4,8 @@
 //! inputs.safetensors, runs the whole pipeline with a trace, and compares **every** intermediate
 //! listed in its meta.json plus the final actions against intermediates.safetensors, with the
 //! default tolerance of shared/golden/README.md: |rust − golden| ≤ 5e-5 + 1e-5·|golden|.
-//! Integer tensors, x_init and the past rows of the sampler state must match exactly.
+//! Integer tensors, x_init and the past rows of the sampler state must match exactly. Models
+//! are loaded on two threads, so the action head runs split into two shards on any machine.
 
 mod common;
 
@@ -24,7 +25,12 @@ fn check_set(name: &str) {
     let steps = meta["sampler"]["num_inference_steps"]
         .as_u64()
         .expect("steps") as usize;
-    let model = FoundryVla::load(&dir).expect("model loads");
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let model = two.install(|| FoundryVla::load(&dir)).expect("model loads");
+    assert_eq!(model.head.team_size(), 2);
     let samples = SampleInputs::read_batch(&dir.join("inputs.safetensors"), None).expect("inputs");
     let mut trace = Trace::new();
     let actions = model

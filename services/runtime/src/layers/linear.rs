@@ -237,7 +237,8 @@ impl Linear {
     /// features `inputs`, in the same precision and for the same kernel; values are copied
     /// exactly. This is how a team of threads divides a product between its members
     /// ([`crate::team`]): whole output features to one member, or a share of the reduction to
-    /// each, whose partial results the team then adds.
+    /// each, whose partial results the team then adds. The bias stays with the share that
+    /// starts at input 0, so shares of the inputs add up to the whole layer.
     pub fn select(&self, outputs: &[Range<usize>], inputs: Range<usize>) -> Result<Self> {
         let (n, k) = (self.out_features, self.in_features);
         let bad = outputs.iter().chain([&inputs]).any(|r| r.start > r.end)
@@ -285,7 +286,7 @@ impl Linear {
             .map(|p| Weight::Bf16(Arc::new(p))),
         }
         .map_err(kernel_err)?;
-        let bias = self.bias.as_ref().map(|b| {
+        let bias = self.bias.as_ref().filter(|_| inputs.start == 0).map(|b| {
             outputs
                 .iter()
                 .flat_map(|r| b[r.clone()].iter().copied())
@@ -504,6 +505,58 @@ mod tests {
             let exact = Linear::from_parts(w.clone(), Some(b.clone()), inp, out).forward(&x, rows);
             assert_ne!(got, exact, "{kind}");
         }
+    }
+
+    #[test]
+    fn a_selection_computes_exactly_its_outputs_and_split_inputs_sum_to_the_whole() {
+        let (rows, inp, out) = (19, 100, 45);
+        let x = sample(rows * inp, 104729, 997, 300.0);
+        let w = sample(out * inp, 7919, 1000, 450.0);
+        let b: Vec<f32> = (0..out).map(|i| i as f32 * 0.25 - 4.0).collect();
+        let f32_layer = Linear::from_parts(w, Some(b), inp, out);
+        let mut layers = vec![f32_layer.clone()];
+        for kind in crate::precision::available_kernels() {
+            layers.push(f32_layer.clone().into_bf16(kind).unwrap());
+        }
+        let outputs = [3..10, 30..45, 0..2];
+        for layer in &layers {
+            let full = layer.forward(&x, rows);
+            let picked = layer.select(&outputs, 0..inp).unwrap();
+            assert_eq!(
+                (picked.in_features(), picked.out_features(), picked.kernel()),
+                (inp, 24, layer.kernel())
+            );
+            let got = picked.forward(&x, rows);
+            let want: Vec<f32> = full
+                .chunks_exact(out)
+                .flat_map(|row| outputs.iter().flat_map(|r| row[r.clone()].iter().copied()))
+                .collect();
+            assert_eq!(
+                got,
+                want,
+                "{:?}: whole outputs are computed as before",
+                layer.kernel()
+            );
+
+            // Two shares of the inputs (the bias with the first) add up to the whole product.
+            let width = 0..out;
+            let every_output = std::slice::from_ref(&width);
+            let first = layer.select(every_output, 0..37).unwrap();
+            let second = layer.select(every_output, 37..inp).unwrap();
+            let x_first: Vec<f32> = x.chunks_exact(inp).flat_map(|r| r[..37].to_vec()).collect();
+            let x_second: Vec<f32> = x.chunks_exact(inp).flat_map(|r| r[37..].to_vec()).collect();
+            let sum: Vec<f32> = first
+                .forward(&x_first, rows)
+                .iter()
+                .zip(second.forward(&x_second, rows))
+                .map(|(a, b)| a + b)
+                .collect();
+            for (s, f) in sum.iter().zip(&full) {
+                assert!((s - f).abs() <= 1e-4 * (1.0 + f.abs()), "{s} vs {f}");
+            }
+        }
+        assert!(f32_layer.select(&[0..4, 40..46], 0..inp).is_err());
+        assert!(f32_layer.select(&[0..4, 5..6], 90..101).is_err());
     }
 
     #[test]

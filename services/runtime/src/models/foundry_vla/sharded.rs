@@ -19,6 +19,10 @@
 //! around the transformer (a few per cent of the work) simply run on every member. Each weight
 //! byte is read by one member only; the partial sums are the only data that crosses threads.
 //!
+//! Only the action head is split. The LLM's prefill (560 rows, each thread already reading the
+//! weights for 280 of them) measured slower as a team: 1.30–1.33 s against 1.13–1.28 s for its
+//! bf16 stage, the partial sums of 560 rows crossing between the cores twice per layer.
+//!
 //! Results differ from the unsplit [`Transformer`] only in the order the reduction of
 //! `out_proj` and `w3` is summed (per member, then across members), and they do not depend on
 //! the batch: every request's rows go through the same products and the same sums.
