@@ -28,15 +28,14 @@ use std::sync::Mutex;
 
 use crate::layers::Linear;
 use crate::precision::{KernelKind, Precision};
+use crate::team::{lock, run_groups, run_team};
 use crate::trace::{record, Trace};
 use crate::weights::Weights;
 use crate::{Result, RuntimeError};
 
 use super::config::{FoundryVlaConfig, StepConditioning};
-use super::sharded::Share;
-use super::sharded::{Partials, ShardedTransformer};
+use super::sharded::{Partials, ShardedTransformer, Share};
 use super::transformer::{Scratch, Taps, Transformer};
-use crate::team::{lock, run_groups, run_team};
 
 /// Fewest requests per thread for which groups of requests beat a team: the partial sums a team
 /// exchanges grow with the rows while the weight stream it saves does not. The bf16 head on two
