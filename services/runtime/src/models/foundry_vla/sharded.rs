@@ -224,11 +224,11 @@ impl ShardedTransformer {
         rows: &LayerRows,
         scratch: &mut Scratch,
     ) -> Vec<f32> {
-        let (d, block) = (self.cfg.dim, layer);
+        let d = self.cfg.dim;
         let (n_rows, q_rows) = (rows.positions.len(), rows.q_rows);
         let n = q_rows * d;
         let shards = share.shards(self.members);
-        block
+        layer
             .attention_norm
             .forward_into(x, scratch.normed.sized(n_rows * d));
         for s in shards.clone() {
@@ -239,7 +239,7 @@ impl ShardedTransformer {
                 n_rows,
                 scratch.qkv.sized(n_rows * 3 * width),
             );
-            attend(&self.cfg, &block.rope, shard.heads, rows, scratch);
+            attend(&self.cfg, &layer.rope, shard.heads, rows, scratch);
             shard.out_proj.forward_into(
                 scratch.attn.get(q_rows * width),
                 q_rows,
@@ -250,7 +250,7 @@ impl ShardedTransformer {
         let mut y = query_rows(x, rows, d, std::mem::take(&mut scratch.spare));
         partials.add_all(&partials.attention, &mut y);
 
-        block.ffn_norm.forward_into(&y, scratch.normed.sized(n));
+        layer.ffn_norm.forward_into(&y, scratch.normed.sized(n));
         for s in shards {
             let shard = &layer.shards[s];
             let f = shard.hidden;
