@@ -131,12 +131,11 @@ impl Barrier {
 /// One member of a running team: which share is its own, and the meeting point.
 pub(crate) struct Member<'a> {
     index: usize,
-    count: usize,
     barrier: &'a Barrier,
 }
 
 impl Member<'_> {
-    /// This member's index, `0..count`.
+    /// This member's index, `0..members`.
     pub(crate) fn index(&self) -> usize {
         self.index
     }
@@ -144,7 +143,7 @@ impl Member<'_> {
     /// Waits until every member has called `sync` as often as this one; what each wrote before
     /// is then visible to all.
     pub(crate) fn sync(&self) {
-        if self.count > 1 {
+        if self.barrier.members > 1 {
             self.barrier.wait();
         }
     }
@@ -173,34 +172,35 @@ pub(crate) fn run_team<T: Send>(
     if members == 1 {
         return Ok(vec![work(&Member {
             index: 0,
-            count: 1,
             barrier: &barrier,
         })]);
     }
     let (work, barrier) = (&work, &barrier);
     on_serial_threads(members, |index| {
         let _guard = BreakOnPanic(barrier);
-        work(&Member {
-            index,
-            count: members,
-            barrier,
-        })
+        work(&Member { index, barrier })
     })
 }
 
-/// Contiguous, balanced ranges covering `0..items`, at most `groups` of them, none empty.
-pub(crate) fn split(items: usize, groups: usize) -> Vec<Range<usize>> {
-    let groups = groups.clamp(1, items.max(1));
-    let (base, extra) = (items / groups, items % groups);
+/// `total` cut into `parts` contiguous ranges whose lengths differ by at most `granule`, each but
+/// the last a multiple of `granule` (empty ranges where there are fewer granules than parts).
+pub(crate) fn balanced_ranges(total: usize, parts: usize, granule: usize) -> Vec<Range<usize>> {
+    let units = total.div_ceil(granule);
+    let (base, extra) = (units / parts, units % parts);
     let mut start = 0;
-    (0..groups)
-        .map(|g| {
-            let len = base + usize::from(g < extra);
-            let range = start..start + len;
-            start += len;
+    (0..parts)
+        .map(|p| {
+            let end = ((start / granule + base + usize::from(p < extra)) * granule).min(total);
+            let range = start..end;
+            start = end;
             range
         })
         .collect()
+}
+
+/// Contiguous, balanced ranges covering `0..items`, at most `groups` of them, none empty.
+fn split(items: usize, groups: usize) -> Vec<Range<usize>> {
+    balanced_ranges(items, groups.clamp(1, items.max(1)), 1)
 }
 
 /// Runs `work` over `0..items` cut into `groups` contiguous groups (fewer when there are fewer
@@ -259,6 +259,14 @@ mod tests {
         assert_eq!(split(2, 8), vec![0..1, 1..2]);
         assert_eq!(split(1, 4), vec![0..1]);
         assert_eq!(split(0, 4), vec![0..0]);
+    }
+
+    #[test]
+    fn balanced_ranges_are_contiguous_and_on_the_granule() {
+        assert_eq!(balanced_ranges(2816, 2, 32), vec![0..1408, 1408..2816]);
+        assert_eq!(balanced_ranges(100, 3, 32), vec![0..64, 64..96, 96..100]);
+        assert_eq!(balanced_ranges(5, 1, 32), vec![0..5]);
+        assert_eq!(balanced_ranges(3, 3, 1), vec![0..1, 1..2, 2..3]);
     }
 
     #[test]

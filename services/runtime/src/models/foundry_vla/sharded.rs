@@ -33,7 +33,7 @@ use std::sync::Mutex;
 use crate::alloc::ScratchBuf;
 use crate::layers::{fastmath, LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
-use crate::team::{lock, Member};
+use crate::team::{balanced_ranges, lock, Member};
 use crate::Result;
 
 use super::config::TransformerConfig;
@@ -72,22 +72,6 @@ pub struct ShardedTransformer {
     members: usize,
 }
 
-/// `total` cut into `parts` contiguous ranges whose lengths differ by at most `granule`, each
-/// (but the last) a multiple of `granule`.
-fn cut(total: usize, parts: usize, granule: usize) -> Vec<Range<usize>> {
-    let units = total.div_ceil(granule);
-    let (base, extra) = (units / parts, units % parts);
-    let mut start = 0;
-    (0..parts)
-        .map(|p| {
-            let end = ((start / granule + base + usize::from(p < extra)) * granule).min(total);
-            let range = start..end;
-            start = end;
-            range
-        })
-        .collect()
-}
-
 impl ShardedTransformer {
     /// Splits `t` into `members` shards per block (fewer for models with fewer heads), moving its
     /// weights: the split model holds the same bytes as the whole one.
@@ -96,9 +80,9 @@ impl ShardedTransformer {
         // At most one member per head and per 32 hidden units: no shard is ever empty.
         let members = members.clamp(1, cfg.heads.min(cfg.ffn_dim.div_ceil(32)).max(1));
         let (d, hd) = (cfg.dim, cfg.head_dim());
-        let heads = cut(cfg.heads, members, 1);
+        let heads = balanced_ranges(cfg.heads, members, 1);
         // Hidden units in multiples of 32: the bf16 kernels pad the reduction to 32.
-        let hidden = cut(cfg.ffn_dim, members, 32);
+        let hidden = balanced_ranges(cfg.ffn_dim, members, 32);
         let model_width = 0..d;
         let every_output = std::slice::from_ref(&model_width);
         let layers = t
@@ -328,19 +312,5 @@ impl Partials {
                 *a += b;
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn cuts_are_contiguous_balanced_and_on_the_granule() {
-        assert_eq!(cut(16, 2, 1), vec![0..8, 8..16]);
-        assert_eq!(cut(2816, 2, 32), vec![0..1408, 1408..2816]);
-        assert_eq!(cut(100, 3, 32), vec![0..64, 64..96, 96..100]);
-        assert_eq!(cut(5, 1, 32), vec![0..5]);
-        assert_eq!(cut(3, 3, 1), vec![0..1, 1..2, 2..3]);
     }
 }
