@@ -26,7 +26,9 @@
 //!   which reuses nothing), so the two A tiles of a row pair over one
 //!   block (16 KiB) stay in L1 while the B strips of the column block stream from L2; columns in blocks
 //!   of [`NC_STRIPS`] strips (B block 256 KiB, accumulators up to 1 MiB for [`Amx::MC`] rows, both
-//!   L2-resident). The first `k` block starts from zeroed tiles unless accumulating. Tile operand loads
+//!   L2-resident). The first `k` block starts from zeroed tiles unless accumulating. With enough row
+//!   pairs to reuse each block, the micro-kernels prefetch the next block's weights into L2 while
+//!   they work on this one ([`PREFETCH_MIN_ROW_PAIRS`]). Tile operand loads
 //!   do not overlap well with `TDPBF16PS` on the tiles they refill (tiles are not renamed), so the
 //!   kernel reaches about 1–1.3 TFLOP/s per core on large shapes against ~3.1 for back-to-back
 //!   `TDPBF16PS` alone; the rest goes to loads of A/B/C tiles from L1/L2.
@@ -36,6 +38,7 @@ use crate::buffer::{give_back, take, Slot};
 use crate::driver::Kernel;
 use crate::pack::{PackedWeight, KTILE, STRIP};
 use std::arch::asm;
+use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
 
 /// Narrowest output whose C tiles are kept in `out` itself (see [`compute_block`]).
 const DIRECT_MIN_N: usize = 2048;
@@ -43,6 +46,13 @@ const DIRECT_MIN_N: usize = 2048;
 const KC_TILES: usize = 8;
 /// Strips per column block.
 const NC_STRIPS: usize = 32;
+/// Fewest row pairs for which the kernel prefetches the next cache block's weights into L2.
+/// With this many, a block's products take about as long as its weights take to arrive from
+/// memory, and fetching them ahead overlaps the two: the flow head at batch 16 (two groups of
+/// 120 rows, four pairs) ran in 757–778 ms against 833–860 without. With fewer the products
+/// cannot cover the stream and the prefetches only compete with the tile loads for the same
+/// weights: batch 4 (a team at 60 rows, two pairs) went from 370 to 430–510 ms.
+const PREFETCH_MIN_ROW_PAIRS: usize = 4;
 /// bf16 elements in one 16 × 64-byte tile.
 const TILE_ELEMS: usize = 16 * KTILE;
 /// Bytes per tile row: the stride of every panel and weight tile.
@@ -217,6 +227,8 @@ unsafe fn compute_block(
         (true, true) => row_tiles,
         (true, false) => (rows / 16) & !1,
     };
+    let row_pairs = row_tiles.div_ceil(2);
+    let prefetching = row_pairs >= PREFETCH_MIN_ROW_PAIRS;
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         let block = if direct {
@@ -233,7 +245,21 @@ unsafe fn compute_block(
             let kcount = kc_tiles.min(k_tiles - kb);
             let load = accumulate || kb > 0;
             let last_k_block = kb + kcount == k_tiles;
-            for ti in (0..row_tiles).step_by(2) {
+            // The cache block after this one: the next k block of these strips, or the first of
+            // the next column block. Row pair `pair` prefetches its share of that block's k tiles
+            // for the strips it is working on, so the whole block is requested once, spread evenly.
+            let (next_nb, next_kb) = if kb + kcount < k_tiles {
+                (nb, kb + kcount)
+            } else {
+                (nb + NC_STRIPS, 0)
+            };
+            let next_ne = (next_nb + NC_STRIPS).min(s1);
+            let next_kcount = kc_tiles.min(k_tiles.saturating_sub(next_kb));
+            for (pair, ti) in (0..row_tiles).step_by(2).enumerate() {
+                let (pf_t0, pf_t1) = (
+                    pair * next_kcount / row_pairs,
+                    (pair + 1) * next_kcount / row_pairs,
+                );
                 let two_rows = ti + 1 < row_tiles;
                 let target = if last_k_block && ti < final_in_out_tiles {
                     &in_out
@@ -246,7 +272,19 @@ unsafe fn compute_block(
                     // pointers are formed with wrapping_add and never dereferenced.
                     let a0 = panel.wrapping_add((ti * k_tiles + kb) * TILE_ELEMS);
                     let b0 = wbase.wrapping_add((sj * k_tiles + kb) * TILE_ELEMS);
+                    let next_strip = sj - nb + next_nb;
+                    let prefetch_from = |strip: usize| {
+                        if prefetching && strip < next_ne && pf_t1 > pf_t0 {
+                            wbase
+                                .wrapping_add((strip * k_tiles + next_kb + pf_t0) * TILE_ELEMS)
+                                .cast::<u8>()
+                        } else {
+                            std::ptr::null()
+                        }
+                    };
                     let ops = Micro {
+                        prefetch: [prefetch_from(next_strip), prefetch_from(next_strip + 1)],
+                        prefetch_lines: (pf_t1 - pf_t0) * TILE_BYTES / TILE_ROW_BYTES,
                         a0,
                         a1: a0.wrapping_add(k_tiles * TILE_ELEMS),
                         b0,
@@ -406,6 +444,11 @@ struct Micro {
     store_stride: usize,
     k_tiles: usize,
     load: bool,
+    /// Starts of two runs of weight lines, from the next cache block, to pull into L2 over the
+    /// k steps (null: none).
+    prefetch: [*const u8; 2],
+    /// Lines in each run.
+    prefetch_lines: usize,
 }
 
 /// `C[2×2 tiles] (+)= A[2 row tiles] · B[2 strips]` over `k_tiles` k-tiles; `ROWS2`/`COLS2` switch off
@@ -438,8 +481,15 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
             tile_zero!("2");
             tile_zero!("3");
         }
+        let lines = k.prefetch_lines;
+        let per_step = lines.div_ceil(k.k_tiles.max(1));
         for t in 0..k.k_tiles {
             let off = t * TILE_ELEMS;
+            for run in k.prefetch.into_iter().filter(|p| !p.is_null()) {
+                for line in (t * per_step).min(lines)..((t + 1) * per_step).min(lines) {
+                    _mm_prefetch::<_MM_HINT_T1>(run.add(line * TILE_ROW_BYTES).cast());
+                }
+            }
             tile_load!("4", k.a0.add(off), row);
             tile_load!("6", k.b0.add(off), row);
             tile_dp!("0", "4", "6");

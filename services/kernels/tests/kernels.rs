@@ -86,7 +86,7 @@ fn assert_close(
     println!("  {kind} {shape:?}: worst |err| / Σ|a||w| = {worst:.2e}");
 }
 
-const SHAPES: [(usize, usize, usize); 11] = [
+const SHAPES: [(usize, usize, usize); 12] = [
     (1, 1, 1),
     (3, 17, 5),
     (17, 33, 31),
@@ -98,6 +98,8 @@ const SHAPES: [(usize, usize, usize); 11] = [
     (1, 2048, 6144),
     (7, 5632, 40),
     (520, 96, 100),
+    // Enough row pairs for the AMX kernel to prefetch ahead, across k blocks and column blocks.
+    (130, 300, 700),
 ];
 
 fn ran(kinds: &[KernelKind]) -> String {
