@@ -14,7 +14,7 @@
 //! projection output is read in place. Everything runs in f32 in both precisions (bf16
 //! operands here moved the tiny golden sets' bf16 actions past the reference's own autocast
 //! drift for a few percent of a replan), and the softmax is the vectorised one of
-//! [`fastmath`](super::fastmath) in both.
+//! [`fastmath`] in both.
 //!
 //! Every sequence is one rayon task, with one of two schedules chosen by its own length (never
 //! by what it is batched with, so batching leaves results bit-identical):
@@ -22,7 +22,9 @@
 //!   each query row computed in place from the strided views into the sequence's rows of the
 //!   output, with one row of scores on the stack. Per-head copies and a GEMM
 //!   call per 15 × 15 product cost far more than the arithmetic there (they were a tenth of the
-//!   flow head at batch 16).
+//!   flow head at batch 16). Up to 16 keys, on AVX-512, each head's keys are first transposed
+//!   into a `[head_dim, 16]` block, so that a query's scores for all keys build up in one
+//!   register instead of one horizontal sum per key ([`fastmath::ShortRows`]).
 //! - **long sequences** (the LLM's prompt, the ViT): each head is a nested rayon task whose
 //!   `q·kᵀ` and `p·v` run on faer in blocks of 64 query positions, each block against only the
 //!   keys it may see; one block's scores are the only thing materialised.
@@ -32,7 +34,7 @@ use rayon::prelude::*;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::fastmath::{self, KeyRows};
+use super::fastmath::{self, KeyRows, ShortKeys, ShortRows, SHORT_KEYS};
 
 /// Which keys a query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -69,6 +71,9 @@ pub struct Segment {
 
 /// Longest sequence (in keys) run by the direct schedule.
 pub const DIRECT_KEYS: usize = 64;
+/// Widest head whose transposed keys (sequences of up to [`SHORT_KEYS`] keys) the direct
+/// schedule holds on the stack.
+const SHORT_HEAD_DIM: usize = 256;
 
 /// Attention for every segment and head; returns `[Σ q_len, heads·head_dim]` in segment order.
 #[allow(clippy::too_many_arguments)]
@@ -157,8 +162,42 @@ fn direct_segment(
     block: &mut [f32],
 ) {
     let width = heads * head_dim;
-    let mut scores = [0.0f32; DIRECT_KEYS];
     let (k_at, v_at) = (seg.k_start * k.stride, seg.k_start * v.stride);
+    let short = ShortRows::detect().filter(|_| {
+        seg.k_len <= SHORT_KEYS && head_dim.is_multiple_of(16) && head_dim <= SHORT_HEAD_DIM
+    });
+    if let Some(short) = short {
+        // Each head's keys are transposed once and serve all of its query rows.
+        let mut transposed = [0.0f32; SHORT_HEAD_DIM * SHORT_KEYS];
+        let kt = &mut transposed[..head_dim * SHORT_KEYS];
+        for h in 0..heads {
+            let col = h * head_dim;
+            kt.fill(0.0);
+            for j in 0..seg.k_len {
+                let at = k_at + j * k.stride + k.offset + col;
+                for (c, &x) in k.data[at..at + head_dim].iter().enumerate() {
+                    kt[c * SHORT_KEYS + j] = x;
+                }
+            }
+            for (i, out_row) in block.chunks_exact_mut(width).enumerate() {
+                let q_at = (seg.q_start + i) * q.stride + q.offset + col;
+                let keys = ShortKeys {
+                    kt,
+                    v: &v.data[v_at + v.offset + col..],
+                    stride: v.stride,
+                    visible: visible_keys(mask, i, seg.q_len, seg.k_len),
+                };
+                short.attend(
+                    &mut out_row[col..col + head_dim],
+                    &q.data[q_at..q_at + head_dim],
+                    keys,
+                    scale,
+                );
+            }
+        }
+        return;
+    }
+    let mut scores = [0.0f32; DIRECT_KEYS];
     for (i, out_row) in block.chunks_exact_mut(width).enumerate() {
         let visible = visible_keys(mask, i, seg.q_len, seg.k_len);
         let q_at = (seg.q_start + i) * q.stride + q.offset;
@@ -329,9 +368,18 @@ mod tests {
 
     #[test]
     fn matches_the_definition_for_both_masks_schedules_and_query_subsets() {
-        // Up to DIRECT_KEYS keys take the direct schedule, longer sequences the per-head GEMMs
-        // in query blocks (150 keys: three of them).
-        for (lk, d) in [(7, 4), (DIRECT_KEYS, 8), (DIRECT_KEYS + 9, 8), (150, 8)] {
+        // Up to SHORT_KEYS keys (head width a multiple of 16, on AVX-512) take the
+        // transposed-key rows, other sequences up to DIRECT_KEYS the direct schedule's rows,
+        // longer ones the per-head GEMMs in query blocks (150 keys: three of them).
+        for (lk, d) in [
+            (7, 4),
+            (15, 64),
+            (SHORT_KEYS, 16),
+            (9, 6),
+            (DIRECT_KEYS, 8),
+            (DIRECT_KEYS + 9, 8),
+            (150, 8),
+        ] {
             let k = data(lk * d, 1);
             let v = data(lk * d, 2);
             for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {

@@ -268,6 +268,157 @@ multiversion! {
     }
 }
 
+/// Most keys [`ShortRows::attend`] takes: one 16-lane register of scores.
+pub const SHORT_KEYS: usize = 16;
+
+/// One head's keys of a short sequence held transposed, and its values: `kt[c · SHORT_KEYS + j]`
+/// is key `j`'s column `c` (key slots past the sequence are zero), value row `j` starts at
+/// `j · stride` of `v`, and the first `visible` keys are seen.
+#[derive(Clone, Copy, Debug)]
+pub struct ShortKeys<'a> {
+    /// `[head width, SHORT_KEYS]`.
+    pub kt: &'a [f32],
+    /// Values, from the head's first column of the first row.
+    pub v: &'a [f32],
+    /// Values between consecutive value rows.
+    pub stride: usize,
+    /// Keys the query sees.
+    pub visible: usize,
+}
+
+/// Attention rows over at most [`SHORT_KEYS`] keys (the flow head's 15 tokens) in AVX-512
+/// registers; a value of this type exists only where the CPU has AVX-512F.
+///
+/// With the keys transposed, a query's scores for all keys build up in one register, lane `j`
+/// for key `j`, so there is no horizontal sum per key, and the softmax runs on that register in
+/// one go. Written with intrinsics because LLVM kept the portable form's accumulators in memory:
+/// the row took 5.2% of the batch-16 flow head that way, against 7.3% for the per-key dot
+/// products of [`attend_row`].
+#[derive(Clone, Copy, Debug)]
+pub struct ShortRows(());
+
+impl ShortRows {
+    /// `Some` where the CPU has AVX-512F.
+    pub fn detect() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Some(ShortRows(()));
+        }
+        None
+    }
+
+    /// `out = softmax(scale · q · Kᵀ) · V` over the visible keys, as [`attend_row`]; `out.len()`
+    /// (the head width) must be a multiple of 16 and `keys.kt` hold `out.len() · SHORT_KEYS`
+    /// values. With no visible key the row is zero.
+    ///
+    /// # Panics
+    /// When `out.len()` is not a multiple of 16, or `q`, `keys.kt` or a visible value row is
+    /// shorter than that.
+    pub fn attend(self, out: &mut [f32], q: &[f32], keys: ShortKeys<'_>, scale: f32) {
+        let d = out.len();
+        let visible = keys.visible.min(SHORT_KEYS);
+        assert!(
+            d.is_multiple_of(16) && q.len() >= d && keys.kt.len() >= d * SHORT_KEYS,
+            "short attention row: head width {d}, query {}, keys {}",
+            q.len(),
+            keys.kt.len()
+        );
+        if visible > 0 {
+            assert!(keys.v.len() >= (visible - 1) * keys.stride + d);
+        }
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: a `ShortRows` exists only where AVX-512F is present; the lengths are checked.
+        unsafe {
+            short_row::attend(out, &q[..d], keys, visible, scale)
+        };
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod short_row {
+    use super::{ShortKeys, LN2_HI, LN2_LO, LOG2E, ROUND_MAGIC, SHORT_KEYS as L};
+    use std::arch::x86_64::*;
+
+    /// # Safety
+    /// AVX-512F present; `out.len() == q.len()` a multiple of 16, `keys.kt` at least
+    /// `out.len() · 16` long, the first `visible` value rows inside `keys.v`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn attend(
+        out: &mut [f32],
+        q: &[f32],
+        keys: ShortKeys<'_>,
+        visible: usize,
+        scale: f32,
+    ) {
+        if visible == 0 {
+            out.fill(0.0);
+            return;
+        }
+        // Four chains over the columns in turn, so the adds do not wait on each other.
+        let mut chains = [_mm512_setzero_ps(); 4];
+        for (q4, k4) in q.chunks_exact(4).zip(keys.kt.chunks_exact(4 * L)) {
+            for (r, chain) in chains.iter_mut().enumerate() {
+                // SAFETY: `k4` holds 4 · 16 values.
+                let k = unsafe { _mm512_loadu_ps(k4.as_ptr().add(r * L)) };
+                *chain = _mm512_fmadd_ps(_mm512_set1_ps(q4[r]), k, *chain);
+            }
+        }
+        let dots = _mm512_add_ps(
+            _mm512_add_ps(chains[0], chains[1]),
+            _mm512_add_ps(chains[2], chains[3]),
+        );
+        let live: __mmask16 = ((1u32 << visible) - 1) as u16;
+        let scores = _mm512_mask_mul_ps(
+            _mm512_set1_ps(f32::NEG_INFINITY),
+            live,
+            dots,
+            _mm512_set1_ps(scale),
+        );
+        let max = _mm512_reduce_max_ps(scores);
+        let weights = _mm512_maskz_mov_ps(live, exp(_mm512_sub_ps(scores, _mm512_set1_ps(max))));
+        let inv = 1.0 / _mm512_reduce_add_ps(weights);
+        let mut p = [0.0f32; L];
+        // SAFETY: `p` holds 16 values.
+        unsafe { _mm512_storeu_ps(p.as_mut_ptr(), _mm512_mul_ps(weights, _mm512_set1_ps(inv))) };
+        for (c, o) in out.chunks_exact_mut(16).enumerate() {
+            let mut sum = _mm512_setzero_ps();
+            for (j, &pj) in p[..visible].iter().enumerate() {
+                let at = j * keys.stride + c * 16;
+                let x = &keys.v[at..at + 16];
+                // SAFETY: `x` is 16 values.
+                let x = unsafe { _mm512_loadu_ps(x.as_ptr()) };
+                sum = _mm512_fmadd_ps(_mm512_set1_ps(pj), x, sum);
+            }
+            // SAFETY: `o` is 16 values.
+            unsafe { _mm512_storeu_ps(o.as_mut_ptr(), sum) };
+        }
+    }
+
+    /// [`super::exp`] on 16 lanes (with fused multiply-adds; lanes of −∞ give the clamp's
+    /// tiny value, which the caller masks).
+    #[target_feature(enable = "avx512f")]
+    fn exp(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-87.0)),
+            _mm512_set1_ps(88.0),
+        );
+        let magic = _mm512_set1_ps(ROUND_MAGIC);
+        let t = _mm512_fmadd_ps(x, _mm512_set1_ps(LOG2E), magic);
+        let n = _mm512_sub_ps(t, magic);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(1.0 / 720.0);
+        for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let biased = _mm512_add_epi32(
+            _mm512_sub_epi32(_mm512_castps_si512(t), _mm512_set1_epi32(0x4B40_0000)),
+            _mm512_set1_epi32(127),
+        );
+        _mm512_mul_ps(p, _mm512_castsi512_ps(_mm512_slli_epi32::<23>(biased)))
+    }
+}
+
 /// GELU (tanh form) in place, split over the rayon pool.
 pub fn gelu_tanh(x: &mut [f32]) {
     x.par_chunks_mut(CHUNK).for_each(gelu_tanh_chunk);

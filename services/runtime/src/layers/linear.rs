@@ -236,7 +236,7 @@ impl Linear {
     /// The layer cut down to the output features `outputs` (concatenated in order) and the input
     /// features `inputs`, in the same precision and for the same kernel; values are copied
     /// exactly. This is how a team of threads divides a product between its members
-    /// ([`crate::team`]): whole output features to one member, or a share of the reduction to
+    /// (`crate::team`): whole output features to one member, or a share of the reduction to
     /// each, whose partial results the team then adds. The bias stays with the share that
     /// starts at input 0, so shares of the inputs add up to the whole layer.
     pub fn select(&self, outputs: &[Range<usize>], inputs: Range<usize>) -> Result<Self> {

@@ -18,7 +18,7 @@
 //!
 //! Requests are batched across robots: every step runs one packed head pass for all of them,
 //! which is why this stage gains the most from batching (a few dozen tokens per request). The
-//! sampler runs on a team of threads, one per core ([`crate::team`]): each holds a share of the
+//! sampler runs on a team of threads, one per core (`crate::team`): each holds a share of the
 //! head transformer's heads and MLP units ([`ShardedTransformer`]), so each step streams every
 //! weight from memory once, without a fork-join per product. Large batches are instead cut into
 //! one group of requests per thread, each group computing every shard itself; both ways run

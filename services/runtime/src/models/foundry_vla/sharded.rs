@@ -1,4 +1,4 @@
-//! The action head's transformer split across a team of threads ([`crate::team`]).
+//! The action head's transformer split across a team of threads (`crate::team`).
 //!
 //! Each member owns a contiguous range of attention heads and of MLP hidden units, and the slices
 //! of the block's four projections that go with them (Megatron-LM's split): its rows of `in_proj`
