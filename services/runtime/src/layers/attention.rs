@@ -260,7 +260,7 @@ fn head_attention(
     let vh = gather(v, seg.k_start, lk, col, head_dim);
     let first_position = lk.saturating_sub(lq);
     let mut out = vec![0.0; lq * head_dim];
-    let mut scores = Vec::new();
+    let (mut scores, mut sums) = (Vec::new(), Vec::new());
     let mut i0 = 0;
     while i0 < lq {
         let block_end = ((first_position + i0) / QUERY_BLOCK + 1) * QUERY_BLOCK;
@@ -275,33 +275,41 @@ fn head_attention(
                 &qh[i0 * head_dim..i1 * head_dim],
                 rows,
                 key_rows.transpose(),
+                scale,
                 &mut scores,
             );
-            for (r, row) in scores.chunks_exact_mut(keys).enumerate() {
-                fastmath::softmax_prefix(row, visible_keys(mask, i0 + r, lq, lk), scale);
-            }
+            // The softmax's division is applied to the 64 values of each output row instead of
+            // to its hundreds of weights.
+            sums.clear();
+            sums.extend(scores.chunks_exact_mut(keys).enumerate().map(|(r, row)| {
+                fastmath::softmax_weights_prefix(row, visible_keys(mask, i0 + r, lq, lk))
+            }));
             let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
-            rows_times(
-                &scores,
-                rows,
-                values,
-                &mut out[i0 * head_dim..i1 * head_dim],
-            );
+            let block = &mut out[i0 * head_dim..i1 * head_dim];
+            rows_times(&scores, rows, values, 1.0, block);
+            for (row, &sum) in block.chunks_exact_mut(head_dim).zip(&sums) {
+                // A row that sees no key has zero weights and stays zero.
+                if sum > 0.0 {
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
+                }
+            }
         }
         i0 = i1;
     }
     out
 }
 
-/// `out[m × n] = a[m × k] · b[k × n]` on this thread, every row computed the same way whatever
-/// `m` is: faer's blocked kernel does that for m ≥ 2 but sends a lone row down a matrix-vector
-/// path with another summation order, so a lone row is computed as the first of two.
-fn rows_times(a: &[f32], m: usize, b: MatRef<'_, f32>, out: &mut [f32]) {
+/// `out[m × n] = alpha · a[m × k] · b[k × n]` on this thread, every row computed the same way
+/// whatever `m` is: faer's blocked kernel does that for m ≥ 2 but sends a lone row down a
+/// matrix-vector path with another summation order, so a lone row is computed as the first of
+/// two.
+fn rows_times(a: &[f32], m: usize, b: MatRef<'_, f32>, alpha: f32, out: &mut [f32]) {
     let (k, n) = (b.nrows(), b.ncols());
     if m == 1 {
         let twice: Vec<f32> = a.iter().chain(a).copied().collect();
         let mut out2 = vec![0.0; 2 * n];
-        rows_times(&twice, 2, b, &mut out2);
+        rows_times(&twice, 2, b, alpha, &mut out2);
         out.copy_from_slice(&out2[..n]);
         return;
     }
@@ -310,7 +318,7 @@ fn rows_times(a: &[f32], m: usize, b: MatRef<'_, f32>, out: &mut [f32]) {
         Accum::Replace,
         MatRef::from_row_major_slice(a, m, k),
         b,
-        1.0f32,
+        alpha,
         Par::Seq,
     );
 }

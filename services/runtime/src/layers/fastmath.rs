@@ -91,15 +91,15 @@ fn gelu_erf1(u: f32) -> f32 {
 /// Compiles `$body` (a function of slices, generic code inlined into it) once for AVX-512 and
 /// once for the baseline, and runs the AVX-512 copy where the CPU has it.
 macro_rules! multiversion {
-    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $body:block) => {
+    ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
         $(#[$doc])*
-        pub fn $name($($arg: $ty),*) {
+        pub fn $name($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
-            fn inner($($arg: $ty),*) $body
+            fn inner($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2")]
-                unsafe fn wide($($arg: $ty),*) {
+                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
                     inner($($arg),*)
                 }
                 if std::arch::is_x86_feature_detected!("avx512f")
@@ -176,6 +176,39 @@ multiversion! {
         for x in row.iter_mut() {
             *x *= inv;
         }
+    }
+}
+
+multiversion! {
+    /// `row[j] = e^(row[j] − max(row))` in place; returns the sum, by which the caller divides
+    /// whatever the weights produce (a softmax whose normalisation is left to fewer values).
+    fn exp_shifted_row(row: &mut [f32]) -> f32 {
+        const L: usize = 16;
+        let mut lanes = [f32::NEG_INFINITY; L];
+        let mut chunks = row.chunks_exact(L);
+        for c in &mut chunks {
+            for (m, &x) in lanes.iter_mut().zip(c) {
+                *m = m.max(x);
+            }
+        }
+        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for &x in chunks.remainder() {
+            max = max.max(x);
+        }
+        let mut sums = [0.0f32; L];
+        let mut chunks = row.chunks_exact_mut(L);
+        for c in &mut chunks {
+            for (s, x) in sums.iter_mut().zip(c.iter_mut()) {
+                *x = exp(*x - max);
+                *s += *x;
+            }
+        }
+        let mut sum: f32 = sums.iter().sum();
+        for x in chunks.into_remainder() {
+            *x = exp(*x - max);
+            sum += *x;
+        }
+        sum
     }
 }
 
@@ -449,13 +482,16 @@ pub fn swiglu_into(fused: &[f32], hidden: usize, out: &mut [f32]) {
         });
 }
 
-/// Softmax of `scale · row[..visible]`; the masked tail becomes exactly zero.
-pub fn softmax_prefix(row: &mut [f32], visible: usize, scale: f32) {
+/// The softmax of `row[..visible]` without its division: `e^(x − max)` over the visible
+/// values, the masked tail exactly zero; returns the sum of the weights (0 when nothing is
+/// visible).
+pub fn softmax_weights_prefix(row: &mut [f32], visible: usize) -> f32 {
     let (live, masked) = row.split_at_mut(visible.min(row.len()));
     masked.fill(0.0);
-    if !live.is_empty() {
-        softmax_row(live, scale);
+    if live.is_empty() {
+        return 0.0;
     }
+    exp_shifted_row(live)
 }
 
 #[cfg(test)]
@@ -521,11 +557,18 @@ mod tests {
             let t: f64 = e.iter().sum();
             e.iter().map(|v| v / t).collect()
         };
-        softmax_prefix(&mut row, 30, 0.3);
-        for (g, w) in row.iter().zip(&exact) {
+        let mut scaled: Vec<f32> = row.iter().map(|v| v * 0.3).collect();
+        let sum = softmax_weights_prefix(&mut scaled, 30);
+        softmax_row(&mut row[..30], 0.3);
+        for ((g, s), w) in row.iter().zip(&scaled).zip(&exact) {
             assert!((*g as f64 - w).abs() < 1e-6, "{g} vs {w}");
+            assert!(
+                (*s as f64 / sum as f64 - w).abs() < 1e-6,
+                "{s} / {sum} vs {w}"
+            );
         }
-        assert!(row[30..].iter().all(|&v| v == 0.0));
+        assert!(scaled[30..].iter().all(|&v| v == 0.0));
+        assert_eq!(softmax_weights_prefix(&mut scaled, 0), 0.0);
         let fused: Vec<f32> = (0..40).map(|i| i as f32 * 0.1 - 2.0).collect();
         let y = swiglu(&fused, 20);
         for i in 0..20 {
