@@ -309,7 +309,8 @@ unsafe fn compute_block(
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
                     // flags enable, and so do the C and store tiles (in `out`: whole tiles inside its
                     // rows, below `16 · final_in_out_tiles` for stores, and inside this call's strips;
-                    // in the accumulator: 1 KiB each, 64-byte aligned).
+                    // in the accumulator: 1 KiB each, 64-byte aligned). The prefetch runs are
+                    // k-tiles of strips below `s1`, inside the packed weight.
                     unsafe {
                         match (two_rows, two_cols) {
                             (true, true) => micro::<true, true>(&ops),
@@ -457,7 +458,8 @@ struct Micro {
 /// # Safety
 /// Tiles configured by [`TileConfig::full_tiles`]; every enabled A/B tile readable as `k_tiles`
 /// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes `c_stride` apart,
-/// every enabled store pointer for 16 rows of 64 bytes `store_stride` apart.
+/// every enabled store pointer for 16 rows of 64 bytes `store_stride` apart; every non-null
+/// prefetch run inside one allocation for `prefetch_lines` lines of 64 bytes.
 #[inline(always)]
 unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;

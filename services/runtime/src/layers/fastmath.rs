@@ -16,7 +16,9 @@
 //! Every function is branch-free per element, so LLVM vectorises the loops; each loop is compiled
 //! twice, for AVX-512 and for the baseline target, and the AVX-512 copy is chosen at run time
 //! when the CPU has it. Both copies perform the same IEEE operations in the same order (no fused
-//! multiply-add is introduced), so the two give identical results.
+//! multiply-add is introduced), so the two give identical results. The one exception is
+//! [`ShortRows`], an attention row written with AVX-512 intrinsics, which exists only on
+//! machines that have them.
 
 use rayon::prelude::*;
 
@@ -324,9 +326,9 @@ pub struct ShortKeys<'a> {
 ///
 /// With the keys transposed, a query's scores for all keys build up in one register, lane `j`
 /// for key `j`, so there is no horizontal sum per key, and the softmax runs on that register in
-/// one go. Written with intrinsics because LLVM kept the portable form's accumulators in memory:
-/// the row took 5.2% of the batch-16 flow head that way, against 7.3% for the per-key dot
-/// products of [`attend_row`].
+/// one go. Written with intrinsics (and fused multiply-adds) because LLVM kept the portable
+/// form's accumulators in memory: that form took 5.2% of the batch-16 flow head, this one 3.5%,
+/// the per-key dot products of [`attend_row`] 7.3%. Machines without AVX-512 run `attend_row`.
 #[derive(Clone, Copy, Debug)]
 pub struct ShortRows(());
 
