@@ -161,20 +161,7 @@ multiversion! {
             *x *= scale;
             max = max.max(*x);
         }
-        let mut sums = [0.0f32; L];
-        let mut chunks = row.chunks_exact_mut(L);
-        for c in &mut chunks {
-            for (s, x) in sums.iter_mut().zip(c.iter_mut()) {
-                *x = exp(*x - max);
-                *s += *x;
-            }
-        }
-        let mut sum: f32 = sums.iter().sum();
-        for x in chunks.into_remainder() {
-            *x = exp(*x - max);
-            sum += *x;
-        }
-        let inv = 1.0 / sum;
+        let inv = 1.0 / exp_shifted_sum(row, max);
         for x in row.iter_mut() {
             *x *= inv;
         }
@@ -197,21 +184,30 @@ multiversion! {
         for &x in chunks.remainder() {
             max = max.max(x);
         }
-        let mut sums = [0.0f32; L];
-        let mut chunks = row.chunks_exact_mut(L);
-        for c in &mut chunks {
-            for (s, x) in sums.iter_mut().zip(c.iter_mut()) {
-                *x = exp(*x - max);
-                *s += *x;
-            }
-        }
-        let mut sum: f32 = sums.iter().sum();
-        for x in chunks.into_remainder() {
-            *x = exp(*x - max);
-            sum += *x;
-        }
-        sum
+        exp_shifted_sum(row, max)
     }
+}
+
+/// `row[j] = e^(row[j] − max)` in place, returning the sum: 16 partial sums over the whole
+/// chunks, then the tail. Inlined into both softmax forms, so each is compiled for its caller's
+/// target.
+#[inline(always)]
+fn exp_shifted_sum(row: &mut [f32], max: f32) -> f32 {
+    const L: usize = 16;
+    let mut sums = [0.0f32; L];
+    let mut chunks = row.chunks_exact_mut(L);
+    for c in &mut chunks {
+        for (s, x) in sums.iter_mut().zip(c.iter_mut()) {
+            *x = exp(*x - max);
+            *s += *x;
+        }
+    }
+    let mut sum: f32 = sums.iter().sum();
+    for x in chunks.into_remainder() {
+        *x = exp(*x - max);
+        sum += *x;
+    }
+    sum
 }
 
 multiversion! {
