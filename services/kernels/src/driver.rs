@@ -77,8 +77,8 @@ unsafe impl Send for OutPtr {}
 // SAFETY: see `Send`; shared copies never write overlapping elements.
 unsafe impl Sync for OutPtr {}
 
-/// Runs the product with kernel `K`. `a.len() == m·k`, `out.len() == m·n`, `m >= 1` (checked by the
-/// caller).
+/// Runs the product with kernel `K`, over rayon's pool when `parallel`, else on this thread.
+/// `a.len() == m·k`, `out.len() == m·n`, `m >= 1` (checked by the caller).
 ///
 /// # Safety
 /// `K` must be available on this machine (detection passed).
@@ -88,9 +88,14 @@ pub(crate) unsafe fn run<K: Kernel>(
     w: &PackedWeight,
     out: &mut [f32],
     accumulate: bool,
+    parallel: bool,
 ) {
     let (n, k) = (w.n(), w.k());
-    let threads = rayon::current_num_threads().max(1);
+    let threads = if parallel {
+        rayon::current_num_threads().max(1)
+    } else {
+        1
+    };
     let macs = m.saturating_mul(n).saturating_mul(k);
     if threads == 1 || macs < SERIAL_MACS {
         // SAFETY: forwarded contract; this thread owns all of `out`.

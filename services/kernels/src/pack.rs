@@ -49,6 +49,237 @@ pub(crate) fn bf16_bits_to_f32_daz(b: u16) -> f32 {
     f32::from_bits(u32::from(b & keep) << 16)
 }
 
+/// Packed elements below which a weight is packed on the calling thread.
+const PARALLEL_PACK_MIN: usize = 1 << 16;
+
+/// The values a [`PackedWeight`] is packed from.
+#[derive(Clone, Copy)]
+enum Source<'a> {
+    /// Row-major `[n × k]` f32, rounded at packing.
+    F32(&'a [f32]),
+    /// Row-major `[k × n]` f32 (the weight transposed), rounded at packing.
+    F32KMajor(&'a [f32]),
+    /// Row-major `[n × k]` bf16 bit patterns, copied.
+    Bf16(&'a [u16]),
+}
+
+impl Source<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Source::F32(w) | Source::F32KMajor(w) => w.len(),
+            Source::Bf16(w) => w.len(),
+        }
+    }
+
+    /// bf16 bits of weight element (output `j`, input `kk`).
+    fn bits(&self, shape: Shape, j: usize, kk: usize) -> u16 {
+        match self {
+            Source::F32(w) => bf16_bits_rne(w[j * shape.k + kk]),
+            Source::F32KMajor(w) => bf16_bits_rne(w[kk * shape.n + j]),
+            Source::Bf16(w) => w[j * shape.k + kk],
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Shape {
+    n: usize,
+    k: usize,
+    k_pad: usize,
+}
+
+/// How strips are filled: element by element anywhere, or 16 columns × 32 `k` at a time with
+/// AVX-512 where the CPU has it. Both write the same bits: the vector rounding is the integer
+/// form of [`bf16_bits_rne`], not `VCVTNE2PS2BF16`, which would flush subnormals and quiet NaNs
+/// differently.
+#[derive(Clone, Copy)]
+enum Packer {
+    Scalar,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Packer {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+        {
+            return Packer::Avx512;
+        }
+        Packer::Scalar
+    }
+
+    /// Fills strip `s` (`k_pad × 16` elements, zero on entry).
+    fn strip(self, source: Source, shape: Shape, s: usize, strip: &mut [u16]) {
+        match self {
+            Packer::Scalar => scalar_strip(source, shape, s, strip),
+            // SAFETY: `detect` saw AVX-512F and AVX-512BW on this CPU; the strip has `k_pad × 16`
+            // elements and the source `n × k`, checked by `pack`.
+            #[cfg(target_arch = "x86_64")]
+            Packer::Avx512 => unsafe { x86::strip(source, shape, s, strip) },
+        }
+    }
+}
+
+fn scalar_strip(source: Source, shape: Shape, s: usize, strip: &mut [u16]) {
+    for jj in 0..STRIP.min(shape.n - s * STRIP) {
+        for kk in 0..shape.k {
+            strip[(kk / 2) * 2 * STRIP + jj * 2 + (kk & 1)] =
+                source.bits(shape, s * STRIP + jj, kk);
+        }
+    }
+}
+
+/// The AVX-512 packer. A strip is built one 16 × 32 block (one AMX B tile, 1 KiB) at a time: for
+/// `[n × k]` sources the 16 weight rows' `k` pairs are loaded as 16 registers of 32-bit pairs
+/// and transposed, so that register `p` holds pair `p` of every column; for `[k × n]` sources
+/// the two rows of a pair are interleaved directly.
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Shape, Source, KTILE, STRIP};
+    use std::arch::x86_64::*;
+
+    /// Lanes selected by the low `count` bits (count ≤ 16).
+    fn mask16(count: usize) -> __mmask16 {
+        ((1u32 << count.min(16)) - 1) as __mmask16
+    }
+
+    /// [`super::bf16_bits_rne`] on 16 lanes: the bf16 bits in the low half of each 32-bit lane.
+    #[target_feature(enable = "avx512f")]
+    fn round16(x: __m512) -> __m512i {
+        let bits = _mm512_castps_si512(x);
+        let abs = _mm512_and_si512(bits, _mm512_set1_epi32(0x7FFF_FFFF));
+        let nan = _mm512_cmpgt_epu32_mask(abs, _mm512_set1_epi32(0x7F80_0000));
+        let high = _mm512_srli_epi32::<16>(bits);
+        let lsb = _mm512_and_si512(high, _mm512_set1_epi32(1));
+        let bias = _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF));
+        let rounded = _mm512_srli_epi32::<16>(_mm512_add_epi32(bits, bias));
+        let quiet = _mm512_or_si512(high, _mm512_set1_epi32(0x40));
+        _mm512_mask_blend_epi32(nan, rounded, quiet)
+    }
+
+    /// `count` (≤ 16) floats at `src` rounded, zero beyond.
+    ///
+    /// # Safety
+    /// `src` readable for `count` floats; AVX-512F available.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn rounded_lanes(src: *const f32, count: usize) -> __m512i {
+        // SAFETY: masked-off lanes are not read.
+        round16(unsafe { _mm512_maskz_loadu_ps(mask16(count), src) })
+    }
+
+    /// Pairs `p = 0..16` of the 32 values of one weight row from input `k0` on (zero past `k`),
+    /// pair `p` in lane `p` with the even element in the low half.
+    ///
+    /// # Safety
+    /// `j < n`, `k0 < k`; AVX-512F and AVX-512BW available.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn row_pairs(source: Source, shape: Shape, j: usize, k0: usize) -> __m512i {
+        let rem = shape.k - k0;
+        match source {
+            Source::F32(w) => {
+                // SAFETY: row j holds k floats; the loads read at most `rem` of them from k0.
+                let (lo, hi) = unsafe {
+                    let row = w.as_ptr().add(j * shape.k + k0);
+                    (
+                        rounded_lanes(row, rem),
+                        rounded_lanes(row.add(16.min(rem)), rem.saturating_sub(16)),
+                    )
+                };
+                let lo = _mm512_castsi256_si512(_mm512_cvtepi32_epi16(lo));
+                _mm512_inserti64x4::<1>(lo, _mm512_cvtepi32_epi16(hi))
+            }
+            Source::Bf16(w) => {
+                let mask = if rem >= KTILE {
+                    u32::MAX
+                } else {
+                    (1u32 << rem) - 1
+                };
+                // SAFETY: as above, masked-off elements are not read.
+                unsafe { _mm512_maskz_loadu_epi16(mask, w.as_ptr().add(j * shape.k + k0).cast()) }
+            }
+            Source::F32KMajor(_) => unreachable!("k-major sources are packed by pairs of rows"),
+        }
+    }
+
+    /// `r` transposed as a 16 × 16 matrix of 32-bit lanes (register = row). Stage `b` swaps bit
+    /// `b` of the row index with bit `b` of the lane index, by two-source permutes of the register
+    /// pairs that differ in that bit.
+    #[target_feature(enable = "avx512f")]
+    fn transpose16(r: &mut [__m512i; 16]) {
+        for b in 0..4 {
+            let step = 1usize << b;
+            let (mut low, mut high) = ([0i32; 16], [0i32; 16]);
+            for c in 0..16 {
+                let (lo, hi) = if c & step == 0 {
+                    (c, c + step)
+                } else {
+                    (16 + c - step, 16 + c)
+                };
+                (low[c], high[c]) = (lo as i32, hi as i32);
+            }
+            // SAFETY: 64-byte loads of 16-element arrays.
+            let (low, high) = unsafe {
+                (
+                    _mm512_loadu_si512(low.as_ptr().cast()),
+                    _mm512_loadu_si512(high.as_ptr().cast()),
+                )
+            };
+            for r0 in (0..16).filter(|r| r & step == 0) {
+                let (a, bb) = (r[r0], r[r0 | step]);
+                r[r0] = _mm512_permutex2var_epi32(a, low, bb);
+                r[r0 | step] = _mm512_permutex2var_epi32(a, high, bb);
+            }
+        }
+    }
+
+    /// Fills strip `s` as [`super::scalar_strip`] does.
+    ///
+    /// # Safety
+    /// AVX-512F and AVX-512BW available; `strip` holds `k_pad × 16` elements; the source holds
+    /// `n × k` values.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub(super) unsafe fn strip(source: Source, shape: Shape, s: usize, strip: &mut [u16]) {
+        let cols = STRIP.min(shape.n - s * STRIP);
+        let out = strip.as_mut_ptr().cast::<__m512i>();
+        for t in 0..shape.k_pad / KTILE {
+            let k0 = t * KTILE;
+            let mut rows = [_mm512_setzero_si512(); 16];
+            match source {
+                Source::F32KMajor(wt) => {
+                    for (p, row) in rows.iter_mut().enumerate() {
+                        let kk = k0 + 2 * p;
+                        // SAFETY: row kk (and kk + 1 when below k) of `wt` holds n floats, of
+                        // which the 16-column strip reads `cols` from column 16·s.
+                        let at = |kk: usize| unsafe {
+                            if kk < shape.k {
+                                rounded_lanes(wt.as_ptr().add(kk * shape.n + s * STRIP), cols)
+                            } else {
+                                _mm512_setzero_si512()
+                            }
+                        };
+                        *row = _mm512_or_si512(at(kk), _mm512_slli_epi32::<16>(at(kk + 1)));
+                    }
+                }
+                _ => {
+                    for (jj, row) in rows.iter_mut().enumerate().take(cols) {
+                        // SAFETY: column s·16 + jj < n and k0 < k_pad; past k nothing is read.
+                        if k0 < shape.k {
+                            *row = unsafe { row_pairs(source, shape, s * STRIP + jj, k0) };
+                        }
+                    }
+                    transpose16(&mut rows);
+                }
+            }
+            for (p, row) in rows.iter().enumerate() {
+                // SAFETY: tile t's pair rows t·16 + p are 64-byte rows inside the strip.
+                unsafe { _mm512_storeu_si512(out.add(t * 16 + p), *row) };
+            }
+        }
+    }
+}
+
 /// A Linear weight packed once for the bf16 kernels.
 ///
 /// Memory is `n_pad × k_pad × 2` bytes (`n_pad`, `k_pad`: `n`, `k` rounded up to 16 and 32), i.e.
@@ -82,7 +313,19 @@ impl PackedWeight {
     /// [`KernelError::WeightLength`] when `w.len() != n × k`, [`KernelError::Unavailable`] when `kind`
     /// cannot run on this machine.
     pub fn from_f32(w: &[f32], n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
-        Self::pack(w, n, k, kind, |x: &f32| bf16_bits_rne(*x))
+        Self::pack(Source::F32(w), n, k, kind)
+    }
+
+    /// Like [`PackedWeight::from_f32`] for a weight given transposed: `wt` is row-major `[k × n]`
+    /// (row `i` holds input feature `i` of every output), as a product's right-hand side `B` in
+    /// `a · B` is usually stored. Packs the same layout `from_f32` gives for `wt`'s transpose.
+    pub fn from_f32_k_major(
+        wt: &[f32],
+        n: usize,
+        k: usize,
+        kind: KernelKind,
+    ) -> Result<Self, KernelError> {
+        Self::pack(Source::F32KMajor(wt), n, k, kind)
     }
 
     /// Packs a bf16 weight `w` (row-major `[n × k]`) unchanged, for the kernel `kind`. Same errors as
@@ -93,16 +336,12 @@ impl PackedWeight {
         k: usize,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        Self::pack(w, n, k, kind, |x: &half::bf16| x.to_bits())
+        // SAFETY: `half::bf16` is a `repr(transparent)` wrapper of `u16`.
+        let bits = unsafe { std::slice::from_raw_parts(w.as_ptr().cast::<u16>(), w.len()) };
+        Self::pack(Source::Bf16(bits), n, k, kind)
     }
 
-    fn pack<T: Sync>(
-        w: &[T],
-        n: usize,
-        k: usize,
-        kind: KernelKind,
-        to_bits: impl Fn(&T) -> u16 + Sync,
-    ) -> Result<Self, KernelError> {
+    fn pack(source: Source, n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
         check_dim("n", n)?;
         check_dim("k", k)?;
         // Both factors are at most 2^24, so the product fits in u64 and usize on 64-bit targets; on
@@ -113,12 +352,12 @@ impl PackedWeight {
             min: 1,
             max: usize::MAX / k,
         })?;
-        if w.len() != expected {
+        if source.len() != expected {
             return Err(KernelError::WeightLength {
                 n,
                 k,
                 expected,
-                actual: w.len(),
+                actual: source.len(),
             });
         }
         kernel_available(kind)?;
@@ -137,17 +376,22 @@ impl PackedWeight {
             .filter(|b| *b <= isize::MAX as usize)
             .ok_or_else(too_big)?;
         let mut data = AlignedBuf::zeroed(bytes);
-        data.as_u16_mut()[..total]
-            .par_chunks_mut(strip_len)
-            .enumerate()
-            .for_each(|(s, strip)| {
-                for jj in 0..STRIP.min(n - s * STRIP) {
-                    let row = &w[(s * STRIP + jj) * k..][..k];
-                    for (kk, x) in row.iter().enumerate() {
-                        strip[(kk / 2) * 2 * STRIP + jj * 2 + (kk & 1)] = to_bits(x);
-                    }
-                }
-            });
+        let shape = Shape { n, k, k_pad };
+        let packer = Packer::detect();
+        let strips_data = data.as_u16_mut()[..total].chunks_exact_mut(strip_len);
+        // Packing a whole model runs over every strip in parallel; a small operand packed
+        // inside a product (attention's keys and values) stays on its thread.
+        if total >= PARALLEL_PACK_MIN {
+            strips_data
+                .collect::<Vec<_>>()
+                .into_par_iter()
+                .enumerate()
+                .for_each(|(s, strip)| packer.strip(source, shape, s, strip));
+        } else {
+            for (s, strip) in strips_data.enumerate() {
+                packer.strip(source, shape, s, strip);
+            }
+        }
         Ok(PackedWeight {
             n,
             k,
@@ -279,6 +523,68 @@ mod tests {
                     x.to_bits()
                 );
             }
+        }
+    }
+
+    /// Weights with every kind of value the rounding treats specially, at odd positions.
+    fn awkward(len: usize) -> Vec<f32> {
+        let specials = [
+            f32::NAN,
+            -f32::NAN,
+            f32::from_bits(0x7F80_0001),
+            f32::INFINITY,
+            1e-40,
+            -3e-39,
+            f32::from_bits(0x3F80_8000),
+            f32::from_bits(0x3F81_8000),
+            f32::MAX,
+            -0.0,
+        ];
+        (0..len)
+            .map(|i| match i % 37 {
+                7 => specials[(i / 37) % specials.len()],
+                _ => ((i * 7919 % 1009) as f32 - 504.0) * 0.0137,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_vector_packer_writes_the_scalar_packers_bits_for_every_source() {
+        let vector = Packer::detect();
+        if matches!(vector, Packer::Scalar) {
+            println!("no AVX-512F/BW here: only the scalar packer runs");
+        }
+        // Columns and depths that are and are not whole strips and tiles.
+        for (n, k) in [(1, 1), (16, 32), (17, 33), (5, 70), (40, 64), (33, 100)] {
+            let w = awkward(n * k);
+            let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect();
+            let bits: Vec<u16> = w.iter().map(|x| bf16_bits_rne(*x)).collect();
+            let shape = Shape {
+                n,
+                k,
+                k_pad: k.next_multiple_of(KTILE),
+            };
+            for source in [Source::F32(&w), Source::F32KMajor(&wt), Source::Bf16(&bits)] {
+                let strip_len = shape.k_pad * STRIP;
+                let mut want = vec![0u16; n.div_ceil(STRIP) * strip_len];
+                let mut got = want.clone();
+                for (s, strip) in want.chunks_exact_mut(strip_len).enumerate() {
+                    Packer::Scalar.strip(source, shape, s, strip);
+                }
+                for (s, strip) in got.chunks_exact_mut(strip_len).enumerate() {
+                    vector.strip(source, shape, s, strip);
+                }
+                assert_eq!(got, want, "n={n} k={k}");
+            }
+            // Both orientations describe the same weight.
+            let a = PackedWeight::from_f32(&w, n, k, KernelKind::Portable).unwrap();
+            let b = PackedWeight::from_f32_k_major(&wt, n, k, KernelKind::Portable).unwrap();
+            assert_eq!(a.data(), b.data(), "n={n} k={k}");
+            assert_eq!(
+                a.to_bf16().iter().map(|b| b.to_bits()).collect::<Vec<_>>(),
+                bits,
+                "n={n} k={k}"
+            );
         }
     }
 

@@ -7,8 +7,8 @@
 
 use half::bf16;
 use vla_kernels::{
-    available_kernels, best_kernel, detection_report, matmul_bf16, KernelError, KernelKind,
-    PackedWeight,
+    available_kernels, best_kernel, detection_report, matmul_bf16, matmul_bf16_on_this_thread,
+    KernelError, KernelKind, PackedWeight,
 };
 
 /// Small deterministic generator (SplitMix64), so failures reproduce.
@@ -317,7 +317,7 @@ fn nan_in_one_row_stays_in_that_row_and_subnormals_count_as_zero() {
 }
 
 #[test]
-fn uneven_thread_pools_give_the_same_result() {
+fn uneven_thread_pools_and_the_single_thread_entry_give_the_same_result() {
     let mut rng = Rng(9);
     // 1100 rows: several row blocks per thread, split over rows; 100 rows: split over columns.
     for (m, k, n) in [(1100, 300, 90), (100, 300, 90)] {
@@ -336,6 +336,17 @@ fn uneven_thread_pools_give_the_same_result() {
                 out
             };
             let one = run(1);
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(3)
+                .build()
+                .unwrap();
+            let mut alone = vec![0.0; m * n];
+            pool.install(|| matmul_bf16_on_this_thread(&a, m, &packed, &mut alone, false))
+                .unwrap();
+            assert_eq!(
+                alone, one,
+                "{kind} m={m}: on this thread differs from 1 thread"
+            );
             for threads in [2, 3] {
                 // Each output element is summed in the same order whatever the split, so results are equal.
                 assert_eq!(
