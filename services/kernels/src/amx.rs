@@ -33,10 +33,10 @@
 //!   kernel reaches about 1–1.3 TFLOP/s per core on large shapes against ~3.1 for back-to-back
 //!   `TDPBF16PS` alone; the rest goes to loads of A/B/C tiles from L1/L2.
 
-use crate::avx512::convert_chunks;
+use crate::avx512::{convert_chunks, convert_split_chunks};
 use crate::buffer::{give_back, take, Slot};
 use crate::driver::Kernel;
-use crate::pack::{PackedWeight, KTILE, STRIP};
+use crate::pack::{PackedWeight, Split, KTILE, STRIP};
 use std::arch::asm;
 use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
 
@@ -81,7 +81,6 @@ impl Kernel for Amx {
     ) {
         let panel = panel.cast::<u16>();
         let k_tiles = k_pad / KTILE;
-        let row_start = |r: usize| (r / 16) * k_tiles * TILE_ELEMS + (r % 16) * KTILE;
         for r in r0..r1 {
             // SAFETY: row r < rows is inside `a`; its k_tiles chunks of 32 lie inside row tile r/16 of
             // the panel, which holds rows.next_multiple_of(16) rows; the caller guarantees AVX-512 BF16.
@@ -90,24 +89,42 @@ impl Kernel for Amx {
                     a.as_ptr().add(r * k),
                     k,
                     k_tiles,
-                    panel.add(row_start(r)),
+                    panel.add(panel_row(r, k_tiles)),
                     TILE_ELEMS,
                 )
             };
         }
         if r1 == rows {
-            // Pad rows only feed pad rows of C, which are never copied out; zeroing them keeps stale
-            // bytes of the reused buffer out of the tiles all the same.
-            for r in rows..rows.next_multiple_of(16) {
-                for t in 0..k_tiles {
-                    // SAFETY: row r is inside the last row tile of the panel.
-                    unsafe {
-                        panel
-                            .add(row_start(r) + t * TILE_ELEMS)
-                            .write_bytes(0, KTILE)
-                    };
-                }
-            }
+            // SAFETY: the panel holds the last row tile; forwarded contract.
+            unsafe { zero_pad_rows(panel, rows, k_tiles) };
+        }
+    }
+
+    unsafe fn convert_split(
+        a: &[f32],
+        split: Split,
+        rows: usize,
+        r0: usize,
+        r1: usize,
+        panel: *mut u8,
+    ) {
+        let panel = panel.cast::<u16>();
+        let seg_tiles = split.seg / KTILE;
+        for r in r0..r1 {
+            // SAFETY: as in `convert`, with k_tiles = 3·seg_tiles.
+            unsafe {
+                convert_split_chunks(
+                    a.as_ptr().add(r * split.k),
+                    split.k,
+                    seg_tiles,
+                    panel.add(panel_row(r, 3 * seg_tiles)),
+                    TILE_ELEMS,
+                )
+            };
+        }
+        if r1 == rows {
+            // SAFETY: as in `convert`.
+            unsafe { zero_pad_rows(panel, rows, 3 * seg_tiles) };
         }
     }
 
@@ -122,6 +139,31 @@ impl Kernel for Amx {
     ) {
         // SAFETY: forwarded from the trait contract.
         unsafe { compute_block(w, panel.cast(), rows, out, s0, s1, accumulate) }
+    }
+}
+
+/// Offset of panel row `r`'s first k-tile (row tile `r / 16`, row `r % 16` of it).
+fn panel_row(r: usize, k_tiles: usize) -> usize {
+    (r / 16) * k_tiles * TILE_ELEMS + (r % 16) * KTILE
+}
+
+/// Zeroes the panel rows from `rows` to the end of the last row tile.
+///
+/// Pad rows only feed pad rows of C, which are never copied out; zeroing them keeps stale bytes
+/// of the reused buffer out of the tiles all the same.
+///
+/// # Safety
+/// `panel` holds `rows.next_multiple_of(16)` rows of `k_tiles` tiles in this kernel's layout.
+unsafe fn zero_pad_rows(panel: *mut u16, rows: usize, k_tiles: usize) {
+    for r in rows..rows.next_multiple_of(16) {
+        for t in 0..k_tiles {
+            // SAFETY: row r is inside the last row tile of the panel.
+            unsafe {
+                panel
+                    .add(panel_row(r, k_tiles) + t * TILE_ELEMS)
+                    .write_bytes(0, KTILE)
+            };
+        }
     }
 }
 

@@ -17,7 +17,7 @@
 //!   across the `K` blocks.
 
 use crate::driver::Kernel;
-use crate::pack::{PackedWeight, KTILE, STRIP};
+use crate::pack::{PackedWeight, Split, KTILE, STRIP};
 use std::arch::x86_64::*;
 
 /// Reduction depth per cache block.
@@ -58,6 +58,30 @@ impl Kernel for Avx512Bf16 {
                     k,
                     k_pad / KTILE,
                     panel.add(r * k_pad),
+                    KTILE,
+                )
+            };
+        }
+    }
+
+    unsafe fn convert_split(
+        a: &[f32],
+        split: Split,
+        _rows: usize,
+        r0: usize,
+        r1: usize,
+        panel: *mut u8,
+    ) {
+        let panel = panel.cast::<u16>();
+        let seg_chunks = split.seg / KTILE;
+        for r in r0..r1 {
+            // SAFETY: as in `convert`, with row stride 3·seg = k_pad.
+            unsafe {
+                convert_split_chunks(
+                    a.as_ptr().add(r * split.k),
+                    split.k,
+                    seg_chunks,
+                    panel.add(r * 3 * split.seg),
                     KTILE,
                 )
             };
@@ -115,6 +139,43 @@ pub(crate) unsafe fn convert_chunks(
             };
             let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
             _mm512_storeu_si512(dst.add(c * chunk_stride).cast(), packed);
+        }
+    }
+}
+
+/// Like [`convert_chunks`] for the left operand of a split product: the `seg_chunks` chunks of
+/// `hi = bf16(x)` go to chunks `0..seg_chunks` and again to `2·seg_chunks..`, those of
+/// `lo = bf16(x − hi)` to `seg_chunks..2·seg_chunks`.
+///
+/// # Safety
+/// As [`convert_chunks`] with `3 · seg_chunks` destination chunks.
+#[target_feature(enable = "avx512f,avx512bf16")]
+pub(crate) unsafe fn convert_split_chunks(
+    src: *const f32,
+    k: usize,
+    seg_chunks: usize,
+    dst: *mut u16,
+    chunk_stride: usize,
+) {
+    let widen =
+        |half: __m256i| _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)));
+    for c in 0..seg_chunks {
+        let base = c * KTILE;
+        let rem = k.saturating_sub(base);
+        let mask = |count: usize| -> __mmask16 { ((1u32 << count.min(16)) - 1) as __mmask16 };
+        // SAFETY: masked loads read only the `rem` floats of `src[base..k]`; the three stores
+        // write 64 bytes inside chunks c, seg_chunks + c and 2·seg_chunks + c of `dst`.
+        unsafe {
+            let lo = _mm512_maskz_loadu_ps(mask(rem), src.add(base.min(k)));
+            let hi =
+                _mm512_maskz_loadu_ps(mask(rem.saturating_sub(16)), src.add((base + 16).min(k)));
+            let head: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
+            let rest_lo = _mm512_sub_ps(lo, widen(_mm512_castsi512_si256(head)));
+            let rest_hi = _mm512_sub_ps(hi, widen(_mm512_extracti64x4_epi64::<1>(head)));
+            let tail: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(rest_hi, rest_lo));
+            _mm512_storeu_si512(dst.add(c * chunk_stride).cast(), head);
+            _mm512_storeu_si512(dst.add((seg_chunks + c) * chunk_stride).cast(), tail);
+            _mm512_storeu_si512(dst.add((2 * seg_chunks + c) * chunk_stride).cast(), head);
         }
     }
 }

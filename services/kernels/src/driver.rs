@@ -15,7 +15,7 @@
 //! - tiny products run on the calling thread; rayon's fork costs more than they do.
 
 use crate::buffer::{give_back, take, Slot};
-use crate::pack::PackedWeight;
+use crate::pack::{bf16_bits_rne, PackedWeight, Split};
 use rayon::prelude::*;
 
 /// One bf16 kernel: its activation panel layout and its block product.
@@ -42,6 +42,36 @@ pub(crate) trait Kernel {
         r1: usize,
         panel: *mut u8,
     );
+
+    /// Like [`Kernel::convert`] for the left operand of a split product ([`crate::SplitWeight`]):
+    /// row `r` of `a` (row stride `split.k`) becomes `[hi, lo, hi]`, each part `split.seg` long
+    /// (zero past `split.k`), with `hi = bf16(x)` and `lo = bf16(x − hi)`. The default stages the
+    /// three parts in f32 and converts them as a whole row; the x86 kernels write them straight
+    /// from `a`.
+    ///
+    /// # Safety
+    /// As [`Kernel::convert`] with `k_pad = 3 · split.seg`.
+    unsafe fn convert_split(
+        a: &[f32],
+        split: Split,
+        rows: usize,
+        r0: usize,
+        r1: usize,
+        panel: *mut u8,
+    ) {
+        let (k, seg) = (split.k, split.seg);
+        let k_pad = 3 * seg;
+        let mut staged = vec![0.0f32; rows * k_pad];
+        for r in r0..r1 {
+            let parts = &mut staged[r * k_pad..(r + 1) * k_pad];
+            for (i, &x) in a[r * k..(r + 1) * k].iter().enumerate() {
+                let hi = f32::from_bits(u32::from(bf16_bits_rne(x)) << 16);
+                (parts[i], parts[seg + i], parts[2 * seg + i]) = (x, x - hi, x);
+            }
+        }
+        // SAFETY: forwarded contract; `staged` holds `rows` rows of `k_pad` values.
+        unsafe { Self::convert(&staged, k_pad, k_pad, rows, r0, r1, panel) }
+    }
 
     /// `out[r][16·s0 .. min(16·s1, n)] (+)= panel[r] · W[strips s0..s1]ᵀ` for `r < rows`, where `out`
     /// points at the block's first row, row stride `w.n()`. Accumulates into `out` when `accumulate`.
@@ -77,8 +107,8 @@ unsafe impl Send for OutPtr {}
 // SAFETY: see `Send`; shared copies never write overlapping elements.
 unsafe impl Sync for OutPtr {}
 
-/// Runs the product with kernel `K`, over rayon's pool when `parallel`, else on this thread.
-/// `a.len() == m·k`, `out.len() == m·n`, `m >= 1` (checked by the caller).
+/// Runs the product with kernel `K`. `a.len() == m·k`, `out.len() == m·n`, `m >= 1` (checked by the
+/// caller).
 ///
 /// # Safety
 /// `K` must be available on this machine (detection passed).
@@ -88,14 +118,9 @@ pub(crate) unsafe fn run<K: Kernel>(
     w: &PackedWeight,
     out: &mut [f32],
     accumulate: bool,
-    parallel: bool,
 ) {
     let (n, k) = (w.n(), w.k());
-    let threads = if parallel {
-        rayon::current_num_threads().max(1)
-    } else {
-        1
-    };
+    let threads = rayon::current_num_threads().max(1);
     let macs = m.saturating_mul(n).saturating_mul(k);
     if threads == 1 || macs < SERIAL_MACS {
         // SAFETY: forwarded contract; this thread owns all of `out`.
@@ -127,14 +152,59 @@ unsafe fn rows_serial<K: Kernel>(
     out: &mut [f32],
     accumulate: bool,
 ) {
-    let (n, k, k_pad) = (w.n(), w.k(), w.k_pad());
-    let mut panel = take(Slot::Panel, K::panel_bytes(K::MC.min(m), k_pad));
-    for (out, a) in out.chunks_mut(K::MC * n).zip(a.chunks(K::MC * k)) {
-        let rows = a.len() / k;
-        // SAFETY: the panel holds panel_bytes(MC ≥ rows) bytes from the aligned cache; this thread
-        // converts all rows and then owns every strip of this block of `out`.
+    let (k, k_pad) = (w.k(), w.k_pad());
+    // SAFETY: forwarded contract; `convert` gets whole row blocks of `a` and a panel sized for them.
+    unsafe {
+        blocks_serial::<K>(a, m, k, w, out, accumulate, |a, rows, panel| {
+            K::convert(a, k, k_pad, rows, 0, rows, panel)
+        })
+    }
+}
+
+/// [`run`] for a split product (`a` is `[m × split.k]`, `w` packed with [`Split`] parts), on this
+/// thread.
+///
+/// # Safety
+/// As [`run`].
+pub(crate) unsafe fn run_split<K: Kernel>(
+    a: &[f32],
+    m: usize,
+    split: Split,
+    w: &PackedWeight,
+    out: &mut [f32],
+    accumulate: bool,
+) {
+    // SAFETY: forwarded contract; the panel of `w.k_pad() = 3 · split.seg` holds the three parts.
+    unsafe {
+        blocks_serial::<K>(a, m, split.k, w, out, accumulate, |a, rows, panel| {
+            K::convert_split(a, split, rows, 0, rows, panel)
+        })
+    }
+}
+
+/// Row blocks of `a` (row length `a_k`) in turn: each converted by `convert(block, rows, panel)`
+/// into a panel for `w`, then multiplied over all strips.
+///
+/// # Safety
+/// As [`run`]; `convert` must fill the panel as [`Kernel::convert`] does, and the caller owns
+/// `out` exclusively.
+unsafe fn blocks_serial<K: Kernel>(
+    a: &[f32],
+    m: usize,
+    a_k: usize,
+    w: &PackedWeight,
+    out: &mut [f32],
+    accumulate: bool,
+    convert: impl Fn(&[f32], usize, *mut u8),
+) {
+    let n = w.n();
+    let mut panel = take(Slot::Panel, K::panel_bytes(K::MC.min(m), w.k_pad()));
+    for (out, a) in out.chunks_mut(K::MC * n).zip(a.chunks(K::MC * a_k)) {
+        let rows = a.len() / a_k;
+        convert(a, rows, panel.as_mut_ptr());
+        // SAFETY: the panel holds panel_bytes(MC ≥ rows) bytes from the aligned cache, converted
+        // above; this thread owns every strip of this block of `out`.
         unsafe {
-            K::convert(a, k, k_pad, rows, 0, rows, panel.as_mut_ptr());
             K::compute(
                 w,
                 panel.as_ptr(),
@@ -143,8 +213,8 @@ unsafe fn rows_serial<K: Kernel>(
                 0,
                 w.strips(),
                 accumulate,
-            );
-        }
+            )
+        };
     }
     give_back(Slot::Panel, panel);
 }

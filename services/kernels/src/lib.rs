@@ -26,6 +26,11 @@
 //! # Ok::<(), vla_kernels::KernelError>(())
 //! ```
 //!
+//! A third operation serves products of two activations, where bf16 is too coarse:
+//! [`matmul_split_on_this_thread`] on a [`SplitWeight`] takes every operand as a bf16 head plus
+//! a bf16 remainder and keeps about 16 significand bits for three times one bf16 product's work
+//! (the `split` module).
+//!
 //! # Kernels
 //!
 //! Chosen at run time, best first: [`KernelKind::Amx`] (AMX tiles, `TDPBF16PS`),
@@ -69,10 +74,12 @@ mod error;
 mod pack;
 mod portable;
 mod sgemm;
+mod split;
 
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};
+pub use split::{matmul_split_on_this_thread, SplitWeight};
 
 /// A bf16 GEMM implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -227,38 +234,6 @@ pub fn matmul_bf16(
     out: &mut [f32],
     accumulate: bool,
 ) -> Result<(), KernelError> {
-    product(a, m, w, out, accumulate, true)
-}
-
-/// [`matmul_bf16`] on the calling thread alone, for callers that already spread their work over
-/// the pool (attention runs each head as a task and multiplies small blocks inside it, where a
-/// fork per product would cost more than the product). Same arguments, results and errors.
-pub fn matmul_bf16_on_this_thread(
-    a: &[f32],
-    m: usize,
-    w: &PackedWeight,
-    out: &mut [f32],
-    accumulate: bool,
-) -> Result<(), KernelError> {
-    product(a, m, w, out, accumulate, false)
-}
-
-/// `x` rounded to the nearest bf16 (ties to even) and widened back: the value the kernels
-/// multiply by for an activation or weight `x` (subnormal results then count as zero).
-/// `x − round_to_bf16(x)` is exact in f32 and is what a second bf16 product needs to recover
-/// the bits the first one dropped.
-pub fn round_to_bf16(x: f32) -> f32 {
-    f32::from_bits(u32::from(pack::bf16_bits_rne(x)) << 16)
-}
-
-fn product(
-    a: &[f32],
-    m: usize,
-    w: &PackedWeight,
-    out: &mut [f32],
-    accumulate: bool,
-    parallel: bool,
-) -> Result<(), KernelError> {
     let (n, k) = (w.n(), w.k());
     check_lengths(a.len(), out.len(), m, n, k)?;
     kernel_available(w.kind())?;
@@ -268,16 +243,16 @@ fn product(
     match w.kind() {
         // SAFETY: the portable kernel needs no CPU feature; lengths were checked against m, n, k.
         KernelKind::Portable => unsafe {
-            driver::run::<portable::Portable>(a, m, w, out, accumulate, parallel)
+            driver::run::<portable::Portable>(a, m, w, out, accumulate)
         },
         // SAFETY: AVX-512 BF16 detection passed just above (`kernel_available`); lengths checked.
         #[cfg(target_arch = "x86_64")]
         KernelKind::Avx512Bf16 => unsafe {
-            driver::run::<avx512::Avx512Bf16>(a, m, w, out, accumulate, parallel)
+            driver::run::<avx512::Avx512Bf16>(a, m, w, out, accumulate)
         },
         // SAFETY: AMX detection (CPU flags, XCR0, Linux permission) passed just above; lengths checked.
         #[cfg(target_arch = "x86_64")]
-        KernelKind::Amx => unsafe { driver::run::<amx::Amx>(a, m, w, out, accumulate, parallel) },
+        KernelKind::Amx => unsafe { driver::run::<amx::Amx>(a, m, w, out, accumulate) },
         #[cfg(not(target_arch = "x86_64"))]
         other => {
             return Err(KernelError::Unavailable {

@@ -54,38 +54,129 @@ const PARALLEL_PACK_MIN: usize = 1 << 16;
 
 /// The values a [`PackedWeight`] is packed from.
 #[derive(Clone, Copy)]
-enum Source<'a> {
-    /// Row-major `[n × k]` f32, rounded at packing.
-    F32(&'a [f32]),
-    /// Row-major `[k × n]` f32 (the weight transposed), rounded at packing.
-    F32KMajor(&'a [f32]),
+pub(crate) enum Source<'a> {
+    /// Output `j`'s `k` inputs at `j · stride`, f32, rounded at packing.
+    F32(Rows<'a>),
+    /// Input `i`'s `n` outputs at `i · stride` (the weight transposed), f32, rounded at packing.
+    F32KMajor(Rows<'a>),
     /// Row-major `[n × k]` bf16 bit patterns, copied.
     Bf16(&'a [u16]),
 }
 
-impl Source<'_> {
-    fn len(&self) -> usize {
-        match self {
-            Source::F32(w) | Source::F32KMajor(w) => w.len(),
-            Source::Bf16(w) => w.len(),
-        }
-    }
+/// Rows of f32 values `stride` apart.
+#[derive(Clone, Copy)]
+pub(crate) struct Rows<'a> {
+    pub(crate) data: &'a [f32],
+    pub(crate) stride: usize,
+    /// Whether `data` must end where the last row does (a whole matrix) rather than may go on
+    /// (a view into a wider one).
+    pub(crate) exact: bool,
+}
 
-    /// bf16 bits of weight element (output `j`, input `kk`).
-    fn bits(&self, shape: Shape, j: usize, kk: usize) -> u16 {
-        match self {
-            Source::F32(w) => bf16_bits_rne(w[j * shape.k + kk]),
-            Source::F32KMajor(w) => bf16_bits_rne(w[kk * shape.n + j]),
-            Source::Bf16(w) => w[j * shape.k + kk],
+impl<'a> Rows<'a> {
+    /// A whole row-major matrix with rows of `len` values.
+    pub(crate) fn whole(data: &'a [f32], len: usize) -> Self {
+        Rows {
+            data,
+            stride: len,
+            exact: true,
         }
     }
 }
 
+impl Source<'_> {
+    /// Checks that the source holds an `n × k` weight: [`KernelError::WeightLength`] when it is
+    /// too short (or, for a whole matrix, not exactly `n × k`), [`KernelError::Dimension`] when
+    /// rows overlap or the extent overflows.
+    fn check(&self, n: usize, k: usize) -> Result<(), KernelError> {
+        let (rows, len, data_len, stride, exact) = match self {
+            Source::F32(r) => (n, k, r.data.len(), r.stride, r.exact),
+            Source::F32KMajor(r) => (k, n, r.data.len(), r.stride, r.exact),
+            Source::Bf16(w) => (n, k, w.len(), k, true),
+        };
+        if stride < len {
+            return Err(KernelError::Dimension {
+                name: "row stride",
+                value: stride,
+                min: len,
+                max: usize::MAX,
+            });
+        }
+        // Both dimensions are at most 2^24, so on 64-bit targets this cannot overflow; on 32-bit
+        // ones checked arithmetic turns an impossible size into an error rather than a wrap.
+        let expected = (rows - 1)
+            .checked_mul(stride)
+            .and_then(|x| x.checked_add(len))
+            .ok_or(KernelError::Dimension {
+                name: "n×k",
+                value: n,
+                min: 1,
+                max: usize::MAX / k,
+            })?;
+        if data_len < expected || (exact && data_len != expected) {
+            return Err(KernelError::WeightLength {
+                n,
+                k,
+                expected,
+                actual: data_len,
+            });
+        }
+        Ok(())
+    }
+
+    /// bf16 bits of packed element (output `j`, stored input `kk`).
+    fn bits(&self, shape: Shape, j: usize, kk: usize) -> u16 {
+        let (i, low_part) = match shape.split {
+            None => (kk, false),
+            Some(split) if kk % split.seg >= split.k => return 0,
+            Some(split) => (kk % split.seg, kk / split.seg == 2),
+        };
+        let x = match self {
+            Source::F32(r) => r.data[j * r.stride + i],
+            Source::F32KMajor(r) => r.data[i * r.stride + j],
+            Source::Bf16(w) => return w[j * shape.source_k() + i],
+        };
+        let hi = bf16_bits_rne(x);
+        if low_part {
+            bf16_bits_rne(x - f32::from_bits(u32::from(hi) << 16))
+        } else {
+            hi
+        }
+    }
+}
+
+/// A weight's shape as packed. For a split weight ([`crate::SplitWeight`]) `k` is the stored
+/// depth `3 · seg` and `split` holds the weight's own depth: stored input `g·seg + i` is part `g`
+/// (hi, hi, lo) of input `i`, zero for `i` past the weight's depth.
 #[derive(Clone, Copy)]
 struct Shape {
     n: usize,
     k: usize,
     k_pad: usize,
+    split: Option<Split>,
+}
+
+/// The split of a weight's depth `k` into three segments of `seg` (a multiple of 32).
+#[derive(Clone, Copy)]
+pub(crate) struct Split {
+    pub(crate) k: usize,
+    pub(crate) seg: usize,
+}
+
+impl Split {
+    pub(crate) fn new(k: usize) -> Self {
+        Split {
+            k,
+            seg: k.next_multiple_of(KTILE),
+        }
+    }
+}
+
+impl Shape {
+    /// Row length of the source (`k` for whole weights, the weight's own depth for split ones).
+    fn source_k(&self) -> usize {
+        self.split.map_or(self.k, |s| s.k)
+    }
 }
 
 /// How strips are filled: element by element anywhere, or 16 columns × 32 `k` at a time with
@@ -159,32 +250,61 @@ mod x86 {
         _mm512_mask_blend_epi32(nan, rounded, quiet)
     }
 
-    /// `count` (≤ 16) floats at `src` rounded, zero beyond.
+    /// `count` (≤ 16) floats at `src` rounded, zero beyond; for the `lo` part of a split weight,
+    /// what is left of each after its rounding, rounded.
     ///
     /// # Safety
     /// `src` readable for `count` floats; AVX-512F available.
     #[target_feature(enable = "avx512f")]
-    unsafe fn rounded_lanes(src: *const f32, count: usize) -> __m512i {
+    unsafe fn rounded_lanes(src: *const f32, count: usize, low_part: bool) -> __m512i {
         // SAFETY: masked-off lanes are not read.
-        round16(unsafe { _mm512_maskz_loadu_ps(mask16(count), src) })
+        let x = unsafe { _mm512_maskz_loadu_ps(mask16(count), src) };
+        let hi = round16(x);
+        if low_part {
+            let widened = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(hi));
+            round16(_mm512_sub_ps(x, widened))
+        } else {
+            hi
+        }
     }
 
-    /// Pairs `p = 0..16` of the 32 values of one weight row from input `k0` on (zero past `k`),
-    /// pair `p` in lane `p` with the even element in the low half.
+    /// Where tile `t`'s 32 stored inputs come from: source inputs from `i0` on, and whether as
+    /// the lo part of a split weight.
+    fn tile_source(shape: Shape, t: usize) -> (usize, bool) {
+        match shape.split {
+            None => (t * KTILE, false),
+            Some(split) => {
+                let seg_tiles = split.seg / KTILE;
+                ((t % seg_tiles) * KTILE, t / seg_tiles == 2)
+            }
+        }
+    }
+
+    /// Pairs `p = 0..16` of the 32 values of one weight row from source input `i0` on (zero past
+    /// the row), pair `p` in lane `p` with the even element in the low half.
     ///
     /// # Safety
-    /// `j < n`, `k0 < k`; AVX-512F and AVX-512BW available.
+    /// `j < n`; AVX-512F and AVX-512BW available.
     #[target_feature(enable = "avx512f,avx512bw")]
-    unsafe fn row_pairs(source: Source, shape: Shape, j: usize, k0: usize) -> __m512i {
-        let rem = shape.k - k0;
+    unsafe fn row_pairs(
+        source: Source,
+        shape: Shape,
+        j: usize,
+        i0: usize,
+        low_part: bool,
+    ) -> __m512i {
+        let rem = shape.source_k().saturating_sub(i0);
+        if rem == 0 {
+            return _mm512_setzero_si512();
+        }
         match source {
-            Source::F32(w) => {
-                // SAFETY: row j holds k floats; the loads read at most `rem` of them from k0.
+            Source::F32(r) => {
+                // SAFETY: row j holds the source's k floats; the loads read `rem` of them from i0.
                 let (lo, hi) = unsafe {
-                    let row = w.as_ptr().add(j * shape.k + k0);
+                    let row = r.data.as_ptr().add(j * r.stride + i0);
                     (
-                        rounded_lanes(row, rem),
-                        rounded_lanes(row.add(16.min(rem)), rem.saturating_sub(16)),
+                        rounded_lanes(row, rem, low_part),
+                        rounded_lanes(row.add(16.min(rem)), rem.saturating_sub(16), low_part),
                     )
                 };
                 let lo = _mm512_castsi256_si512(_mm512_cvtepi32_epi16(lo));
@@ -197,7 +317,10 @@ mod x86 {
                     (1u32 << rem) - 1
                 };
                 // SAFETY: as above, masked-off elements are not read.
-                unsafe { _mm512_maskz_loadu_epi16(mask, w.as_ptr().add(j * shape.k + k0).cast()) }
+                unsafe {
+                    let row = w.as_ptr().add(j * shape.source_k() + i0);
+                    _mm512_maskz_loadu_epi16(mask, row.cast())
+                }
             }
             Source::F32KMajor(_) => unreachable!("k-major sources are packed by pairs of rows"),
         }
@@ -243,31 +366,43 @@ mod x86 {
     pub(super) unsafe fn strip(source: Source, shape: Shape, s: usize, strip: &mut [u16]) {
         let cols = STRIP.min(shape.n - s * STRIP);
         let out = strip.as_mut_ptr().cast::<__m512i>();
+        let seg_tiles = shape.split.map_or(0, |split| split.seg / KTILE);
         for t in 0..shape.k_pad / KTILE {
-            let k0 = t * KTILE;
+            if (seg_tiles..2 * seg_tiles).contains(&t) {
+                // The second part of a split weight repeats the first.
+                // SAFETY: tiles t − seg_tiles and t are distinct 1 KiB runs inside the strip.
+                unsafe {
+                    std::ptr::copy_nonoverlapping(
+                        out.add((t - seg_tiles) * 16),
+                        out.add(t * 16),
+                        16,
+                    )
+                };
+                continue;
+            }
+            let (i0, low_part) = tile_source(shape, t);
             let mut rows = [_mm512_setzero_si512(); 16];
             match source {
-                Source::F32KMajor(wt) => {
+                Source::F32KMajor(r) => {
+                    // SAFETY: source row i < k of `wt` holds n floats, of which the 16-column
+                    // strip reads `cols` from column 16·s.
+                    let at = |i: usize| unsafe {
+                        if i < shape.source_k() {
+                            let row = r.data.as_ptr().add(i * r.stride + s * STRIP);
+                            rounded_lanes(row, cols, low_part)
+                        } else {
+                            _mm512_setzero_si512()
+                        }
+                    };
                     for (p, row) in rows.iter_mut().enumerate() {
-                        let kk = k0 + 2 * p;
-                        // SAFETY: row kk (and kk + 1 when below k) of `wt` holds n floats, of
-                        // which the 16-column strip reads `cols` from column 16·s.
-                        let at = |kk: usize| unsafe {
-                            if kk < shape.k {
-                                rounded_lanes(wt.as_ptr().add(kk * shape.n + s * STRIP), cols)
-                            } else {
-                                _mm512_setzero_si512()
-                            }
-                        };
-                        *row = _mm512_or_si512(at(kk), _mm512_slli_epi32::<16>(at(kk + 1)));
+                        let i = i0 + 2 * p;
+                        *row = _mm512_or_si512(at(i), _mm512_slli_epi32::<16>(at(i + 1)));
                     }
                 }
                 _ => {
                     for (jj, row) in rows.iter_mut().enumerate().take(cols) {
-                        // SAFETY: column s·16 + jj < n and k0 < k_pad; past k nothing is read.
-                        if k0 < shape.k {
-                            *row = unsafe { row_pairs(source, shape, s * STRIP + jj, k0) };
-                        }
+                        // SAFETY: column s·16 + jj < n; past the row nothing is read.
+                        *row = unsafe { row_pairs(source, shape, s * STRIP + jj, i0, low_part) };
                     }
                     transpose16(&mut rows);
                 }
@@ -313,7 +448,7 @@ impl PackedWeight {
     /// [`KernelError::WeightLength`] when `w.len() != n × k`, [`KernelError::Unavailable`] when `kind`
     /// cannot run on this machine.
     pub fn from_f32(w: &[f32], n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
-        Self::pack(Source::F32(w), n, k, kind)
+        Self::pack(Source::F32(Rows::whole(w, k)), n, k, None, kind)
     }
 
     /// Like [`PackedWeight::from_f32`] for a weight given transposed: `wt` is row-major `[k × n]`
@@ -325,7 +460,7 @@ impl PackedWeight {
         k: usize,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        Self::pack(Source::F32KMajor(wt), n, k, kind)
+        Self::pack(Source::F32KMajor(Rows::whole(wt, n)), n, k, None, kind)
     }
 
     /// Packs a bf16 weight `w` (row-major `[n × k]`) unchanged, for the kernel `kind`. Same errors as
@@ -338,29 +473,25 @@ impl PackedWeight {
     ) -> Result<Self, KernelError> {
         // SAFETY: `half::bf16` is a `repr(transparent)` wrapper of `u16`.
         let bits = unsafe { std::slice::from_raw_parts(w.as_ptr().cast::<u16>(), w.len()) };
-        Self::pack(Source::Bf16(bits), n, k, kind)
+        Self::pack(Source::Bf16(bits), n, k, None, kind)
     }
 
-    fn pack(source: Source, n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
+    /// Packs `n × k` values; for `split` weights ([`crate::SplitWeight`]) as three segments of
+    /// `k` rounded up to 32, so the packed weight's own `k` is three times that.
+    pub(crate) fn pack(
+        source: Source,
+        n: usize,
+        k: usize,
+        split: Option<Split>,
+        kind: KernelKind,
+    ) -> Result<Self, KernelError> {
         check_dim("n", n)?;
         check_dim("k", k)?;
-        // Both factors are at most 2^24, so the product fits in u64 and usize on 64-bit targets; on
-        // 32-bit targets checked_mul turns an impossible size into an error rather than a wrap.
-        let expected = n.checked_mul(k).ok_or(KernelError::Dimension {
-            name: "n×k",
-            value: n,
-            min: 1,
-            max: usize::MAX / k,
-        })?;
-        if source.len() != expected {
-            return Err(KernelError::WeightLength {
-                n,
-                k,
-                expected,
-                actual: source.len(),
-            });
-        }
+        source.check(n, k)?;
         kernel_available(kind)?;
+        let expected = n * k;
+        let source_k = k;
+        let k = split.map_or(k, |split| 3 * split.seg);
         let k_pad = k.next_multiple_of(KTILE);
         let strips = n.div_ceil(STRIP);
         let strip_len = k_pad * STRIP;
@@ -376,7 +507,8 @@ impl PackedWeight {
             .filter(|b| *b <= isize::MAX as usize)
             .ok_or_else(too_big)?;
         let mut data = AlignedBuf::zeroed(bytes);
-        let shape = Shape { n, k, k_pad };
+        let shape = Shape { n, k, k_pad, split };
+        debug_assert_eq!(shape.source_k(), source_k);
         let packer = Packer::detect();
         let strips_data = data.as_u16_mut()[..total].chunks_exact_mut(strip_len);
         // Packing a whole model runs over every strip in parallel; a small operand packed
@@ -559,12 +691,26 @@ mod tests {
             let w = awkward(n * k);
             let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect();
             let bits: Vec<u16> = w.iter().map(|x| bf16_bits_rne(*x)).collect();
-            let shape = Shape {
+            let whole = Shape {
                 n,
                 k,
                 k_pad: k.next_multiple_of(KTILE),
+                split: None,
             };
-            for source in [Source::F32(&w), Source::F32KMajor(&wt), Source::Bf16(&bits)] {
+            let split = Split::new(k);
+            let parts = Shape {
+                k: 3 * split.seg,
+                k_pad: 3 * split.seg,
+                split: Some(split),
+                ..whole
+            };
+            for (source, shape) in [
+                (Source::F32(Rows::whole(&w, k)), whole),
+                (Source::F32KMajor(Rows::whole(&wt, n)), whole),
+                (Source::Bf16(&bits), whole),
+                (Source::F32(Rows::whole(&w, k)), parts),
+                (Source::F32KMajor(Rows::whole(&wt, n)), parts),
+            ] {
                 let strip_len = shape.k_pad * STRIP;
                 let mut want = vec![0u16; n.div_ceil(STRIP) * strip_len];
                 let mut got = want.clone();

@@ -7,8 +7,8 @@
 
 use half::bf16;
 use vla_kernels::{
-    available_kernels, best_kernel, detection_report, matmul_bf16, matmul_bf16_on_this_thread,
-    KernelError, KernelKind, PackedWeight,
+    available_kernels, best_kernel, detection_report, matmul_bf16, matmul_split_on_this_thread,
+    KernelError, KernelKind, PackedWeight, SplitWeight,
 };
 
 /// Small deterministic generator (SplitMix64), so failures reproduce.
@@ -316,8 +316,132 @@ fn nan_in_one_row_stays_in_that_row_and_subnormals_count_as_zero() {
     println!("kernels run: {}", ran(&kinds));
 }
 
+/// `Σ a·w` and `Σ |a|·|w|` in f64 of the unrounded operands.
+fn exact(a: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> (Vec<f64>, Vec<f64>) {
+    let (mut out, mut bound) = (vec![0.0; m * n], vec![0.0; m * n]);
+    for i in 0..m {
+        for j in 0..n {
+            for kk in 0..k {
+                let p = f64::from(a[i * k + kk]) * f64::from(w[j * k + kk]);
+                out[i * n + j] += p;
+                bound[i * n + j] += p.abs();
+            }
+        }
+    }
+    (out, bound)
+}
+
 #[test]
-fn uneven_thread_pools_and_the_single_thread_entry_give_the_same_result() {
+fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight() {
+    let kinds = available_kernels();
+    let mut rng = Rng(21);
+    // Depths that are and are not whole tiles (each of the three parts is padded to 32), one
+    // and several row tiles, whole and partial strips.
+    for (m, n, k) in [
+        (1, 1, 1),
+        (7, 20, 45),
+        (37, 64, 192),
+        (70, 130, 48),
+        (33, 17, 100),
+    ] {
+        let a = rng.vec(m * k);
+        let w = rng.vec(n * k);
+        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect();
+        let (want, bound) = exact(&a, &w, m, n, k);
+        let worst = |got: &[f32]| {
+            got.iter()
+                .zip(&want)
+                .zip(&bound)
+                .map(|((g, w), b)| (f64::from(*g) - w).abs() / b.max(1e-30))
+                .fold(0.0f64, f64::max)
+        };
+        for &kind in &kinds {
+            let split = SplitWeight::from_rows(&w, k, n, k, kind).unwrap();
+            assert_eq!((split.n(), split.k(), split.kind()), (n, k, kind));
+            let mut out = vec![0.0; m * n];
+            matmul_split_on_this_thread(&a, m, &split, &mut out, false).unwrap();
+            // The dropped lo·lo term and the rounding of the lo parts: 2^-16 each, relative.
+            let split_err = worst(&out);
+            assert!(
+                split_err < 2f64.powi(-14),
+                "{kind} ({m}, {n}, {k}): {split_err:e}"
+            );
+            // The same weight given transposed, or as columns of a wider matrix, packs to the
+            // same operand.
+            let split_t = SplitWeight::from_k_major_rows(&wt, n, n, k, kind).unwrap();
+            let wide: Vec<f32> = w.chunks(k).flat_map(|r| [r, &[7.0; 3]].concat()).collect();
+            let split_w = SplitWeight::from_rows(&wide, k + 3, n, k, kind).unwrap();
+            let mut out_w = vec![0.0; m * n];
+            matmul_split_on_this_thread(&a, m, &split_w, &mut out_w, false).unwrap();
+            assert_eq!(
+                out_w, out,
+                "{kind} ({m}, {n}, {k}): strided packing differs"
+            );
+            let mut out_t = vec![0.0; m * n];
+            matmul_split_on_this_thread(&a, m, &split_t, &mut out_t, false).unwrap();
+            assert_eq!(
+                out_t, out,
+                "{kind} ({m}, {n}, {k}): k-major packing differs"
+            );
+            // A row does not depend on the rows it is multiplied with.
+            let mut last = vec![0.0; n];
+            matmul_split_on_this_thread(&a[(m - 1) * k..], 1, &split, &mut last, false).unwrap();
+            assert_eq!(
+                last,
+                out[(m - 1) * n..],
+                "{kind} ({m}, {n}, {k}): last row alone"
+            );
+            // Accumulating adds the product to what is there.
+            let base = rng.vec(m * n);
+            let mut sum = base.clone();
+            matmul_split_on_this_thread(&a, m, &split, &mut sum, true).unwrap();
+            for (((s, b), o), bound) in sum.iter().zip(&base).zip(&out).zip(&bound) {
+                let allowed = 1e-5 * (f64::from(b.abs()) + bound) + 1e-30;
+                assert!(
+                    f64::from((s - (b + o)).abs()) <= allowed,
+                    "{kind}: {s} vs {b} + {o}"
+                );
+            }
+            // Plain bf16 products are ~2^-9 off on these operands: the test tells them apart.
+            let plain = PackedWeight::from_f32(&w, n, k, kind).unwrap();
+            let mut rough = vec![0.0; m * n];
+            matmul_bf16(&a, m, &plain, &mut rough, false).unwrap();
+            if k >= 45 {
+                assert!(worst(&rough) > 16.0 * split_err, "{kind} ({m}, {n}, {k})");
+            }
+            println!(
+                "  {kind} ({m}, {n}, {k}): split {split_err:.1e}, bf16 {:.1e}",
+                worst(&rough)
+            );
+        }
+    }
+    let mut out = vec![0.0; 3];
+    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, best_kernel()).unwrap();
+    assert!(matches!(
+        matmul_split_on_this_thread(&[1.0; 3], 1, &w, &mut out, false),
+        Err(KernelError::ActivationLength { .. })
+    ));
+    // Rows that overlap, or a view that ends before its last row, are typed errors.
+    assert!(matches!(
+        SplitWeight::from_rows(&[1.0; 6], 1, 3, 2, best_kernel()),
+        Err(KernelError::Dimension {
+            name: "row stride",
+            ..
+        })
+    ));
+    assert!(matches!(
+        SplitWeight::from_k_major_rows(&[1.0; 6], 4, 3, 2, best_kernel()),
+        Err(KernelError::WeightLength {
+            expected: 7,
+            actual: 6,
+            ..
+        })
+    ));
+    println!("kernels run: {}", ran(&kinds));
+}
+
+#[test]
+fn uneven_thread_pools_give_the_same_result() {
     let mut rng = Rng(9);
     // 1100 rows: several row blocks per thread, split over rows; 100 rows: split over columns.
     for (m, k, n) in [(1100, 300, 90), (100, 300, 90)] {
@@ -336,17 +460,6 @@ fn uneven_thread_pools_and_the_single_thread_entry_give_the_same_result() {
                 out
             };
             let one = run(1);
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(3)
-                .build()
-                .unwrap();
-            let mut alone = vec![0.0; m * n];
-            pool.install(|| matmul_bf16_on_this_thread(&a, m, &packed, &mut alone, false))
-                .unwrap();
-            assert_eq!(
-                alone, one,
-                "{kind} m={m}: on this thread differs from 1 thread"
-            );
             for threads in [2, 3] {
                 // Each output element is summed in the same order whatever the split, so results are equal.
                 assert_eq!(

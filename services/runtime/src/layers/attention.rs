@@ -33,6 +33,7 @@ use rayon::prelude::*;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
+use vla_kernels::{matmul_split_on_this_thread, KernelKind, SplitWeight};
 
 use super::fastmath::{self, KeyRows, ShortKeys, ShortRows, SHORT_KEYS};
 
@@ -43,6 +44,47 @@ pub enum AttentionMask {
     Bidirectional,
     /// Keys up to the query's own position (the LLM, causal action heads).
     Causal,
+}
+
+/// What the long schedule's two products (`q·kᵀ` and `p·v`) run on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Products {
+    /// faer in f32.
+    #[default]
+    F32,
+    /// The AMX tile unit, with each f32 operand `x` split into `hi = bf16(x)` and
+    /// `lo = bf16(x − hi)` and each product taken as `hi·hi + lo·hi + hi·lo` (one bf16 product
+    /// over a threefold reduction, f32 accumulation). That keeps about 16 of f32's 24 significand
+    /// bits, 256 times closer to f32 than a plain bf16 product, at three times the work of one
+    /// on a unit that does bf16 an order of magnitude faster than f32 FMAs (the products were a
+    /// tenth of the LLM's and a seventh of the ViT's bf16 time on faer). Only values of this
+    /// variant that [`Products::for_kernel`] hands out exist on machines with AMX.
+    SplitBf16,
+}
+
+impl Products {
+    /// The products for a stage whose Linear layers run on `kernel` (`None`: f32 precision):
+    /// split bf16 where they run on AMX, f32 otherwise (on the AVX-512 BF16 kernel, three bf16
+    /// dot products cost more than one f32 FMA chain).
+    pub fn for_kernel(kernel: Option<KernelKind>) -> Self {
+        match kernel {
+            Some(KernelKind::Amx) => Products::SplitBf16,
+            _ => Products::F32,
+        }
+    }
+
+    /// These products where they can run for heads of width `head_dim`, else f32: split bf16
+    /// needs AMX on this machine and a non-empty head.
+    fn usable(self, head_dim: usize) -> Self {
+        match self {
+            Products::SplitBf16
+                if head_dim > 0 && vla_kernels::best_kernel() == KernelKind::Amx =>
+            {
+                Products::SplitBf16
+            }
+            _ => Products::F32,
+        }
+    }
 }
 
 /// Rows of a row-major matrix with `stride` values per row, one tensor starting at `offset`.
@@ -85,10 +127,11 @@ pub fn attention(
     heads: usize,
     head_dim: usize,
     mask: AttentionMask,
+    products: Products,
 ) -> Vec<f32> {
     let total_q: usize = segments.iter().map(|s| s.q_len).sum();
     let mut out = vec![0.0; total_q * heads * head_dim];
-    attention_into(q, k, v, segments, heads, head_dim, mask, &mut out);
+    attention_into(q, k, v, segments, heads, head_dim, mask, products, &mut out);
     out
 }
 
@@ -102,10 +145,12 @@ pub fn attention_into(
     heads: usize,
     head_dim: usize,
     mask: AttentionMask,
+    products: Products,
     out: &mut [f32],
 ) {
     let width = heads * head_dim;
     let scale = 1.0 / (head_dim as f32).sqrt();
+    let products = products.usable(head_dim);
     debug_assert_eq!(
         out.len(),
         segments.iter().map(|s| s.q_len).sum::<usize>() * width
@@ -125,7 +170,19 @@ pub fn attention_into(
         } else {
             let results: Vec<Vec<f32>> = (0..heads)
                 .into_par_iter()
-                .map(|h| head_attention(q, k, v, seg, h, head_dim, scale, mask))
+                .map(|h| {
+                    let head = Head {
+                        seg,
+                        col: h * head_dim,
+                        head_dim,
+                        scale,
+                        mask,
+                    };
+                    match products {
+                        Products::F32 => head_attention(q, k, v, head),
+                        Products::SplitBf16 => head_attention_split(q, k, v, head),
+                    }
+                })
                 .collect();
             for (h, result) in results.iter().enumerate() {
                 for (row, values) in block
@@ -229,76 +286,187 @@ fn gather(view: RowView, start: usize, len: usize, col: usize, head_dim: usize) 
     out
 }
 
-/// Query positions per block of the long-sequence schedule.
+/// Query positions per block of the long-sequence schedule; also the keys per chunk of the split
+/// products.
 const QUERY_BLOCK: usize = 64;
 
-/// One head of one long segment, queries in blocks of [`QUERY_BLOCK`] positions, each block
-/// against only the keys its last query may see: under a causal mask the upper triangle (half of
-/// a prompt's scores) is never computed.
-///
-/// Blocks are cut at fixed key positions (queries sit at the end of the keys), so a query's block
-/// has the same keys whether the segment holds every query (the traced path) or only the last few
-/// (the serving path's last layer), and [`rows_times`] computes each row independently of the
-/// others: a row's products have the same shapes on both paths and its result depends on its
-/// position alone (batching changes nothing either). The products run on this task's thread: the
-/// heads are already spread over the pool.
-#[allow(clippy::too_many_arguments)]
-fn head_attention(
-    q: RowView,
-    k: RowView,
-    v: RowView,
+/// One head of one long segment.
+#[derive(Clone, Copy)]
+struct Head {
     seg: Segment,
-    head: usize,
+    /// First column of the head in the q, k and v views.
+    col: usize,
     head_dim: usize,
     scale: f32,
     mask: AttentionMask,
-) -> Vec<f32> {
-    let (lq, lk) = (seg.q_len, seg.k_len);
-    let col = head * head_dim;
-    let qh = gather(q, seg.q_start, lq, col, head_dim);
-    let kh = gather(k, seg.k_start, lk, col, head_dim);
-    let vh = gather(v, seg.k_start, lk, col, head_dim);
-    let first_position = lk.saturating_sub(lq);
-    let mut out = vec![0.0; lq * head_dim];
-    let (mut scores, mut sums) = (Vec::new(), Vec::new());
-    let mut i0 = 0;
-    while i0 < lq {
-        let block_end = ((first_position + i0) / QUERY_BLOCK + 1) * QUERY_BLOCK;
-        let i1 = (block_end - first_position).min(lq);
-        let rows = i1 - i0;
-        let keys = visible_keys(mask, i1 - 1, lq, lk);
-        if keys > 0 {
-            scores.clear();
-            scores.resize(rows * keys, 0.0);
-            let key_rows = MatRef::from_row_major_slice(&kh[..keys * head_dim], keys, head_dim);
-            rows_times(
-                &qh[i0 * head_dim..i1 * head_dim],
-                rows,
-                key_rows.transpose(),
-                scale,
-                &mut scores,
-            );
-            // The softmax's division is applied to the 64 values of each output row instead of
-            // to its hundreds of weights.
-            sums.clear();
-            sums.extend(scores.chunks_exact_mut(keys).enumerate().map(|(r, row)| {
-                fastmath::softmax_weights_prefix(row, visible_keys(mask, i0 + r, lq, lk))
-            }));
-            let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
-            let block = &mut out[i0 * head_dim..i1 * head_dim];
-            rows_times(&scores, rows, values, 1.0, block);
-            for (row, &sum) in block.chunks_exact_mut(head_dim).zip(&sums) {
-                // A row that sees no key has zero weights and stays zero.
-                if sum > 0.0 {
-                    let inv = 1.0 / sum;
-                    row.iter_mut().for_each(|x| *x *= inv);
-                }
+}
+
+impl Head {
+    /// The query blocks: `(i0, i1, keys)` for queries `i0..i1`, which see at most the first
+    /// `keys` keys.
+    ///
+    /// Blocks are cut at fixed key positions (queries sit at the end of the keys), so a query's
+    /// block has the same keys whether the segment holds every query (the traced path) or only
+    /// the last few (the serving path's last layer). Under a causal mask each block sees only
+    /// the keys its last query may see, so the upper triangle (half of a prompt's scores) is
+    /// never computed.
+    fn blocks(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        let (lq, lk) = (self.seg.q_len, self.seg.k_len);
+        let first_position = lk.saturating_sub(lq);
+        let mut i0 = 0;
+        std::iter::from_fn(move || {
+            if i0 >= lq {
+                return None;
             }
+            let block_end = ((first_position + i0) / QUERY_BLOCK + 1) * QUERY_BLOCK;
+            let i1 = (block_end - first_position).min(lq);
+            let block = (i0, i1, visible_keys(self.mask, i1 - 1, lq, lk));
+            i0 = i1;
+            Some(block)
+        })
+    }
+
+    /// Softmax of each row of `scores` (`[rows, keys]`, rows from query `i0`) over the keys its
+    /// query sees, left unnormalised: returns each row's sum, by which the row's output is
+    /// divided instead of dividing its hundreds of weights.
+    fn softmax(&self, scores: &mut [f32], keys: usize, i0: usize, sums: &mut Vec<f32>) {
+        let (lq, lk) = (self.seg.q_len, self.seg.k_len);
+        sums.clear();
+        sums.extend(scores.chunks_exact_mut(keys).enumerate().map(|(r, row)| {
+            fastmath::softmax_weights_prefix(row, visible_keys(self.mask, i0 + r, lq, lk))
+        }));
+    }
+}
+
+/// Divides each output row by its softmax sum; a row that sees no key has zero weights and
+/// stays zero.
+fn normalise(block: &mut [f32], head_dim: usize, sums: &[f32]) {
+    for (row, &sum) in block.chunks_exact_mut(head_dim).zip(sums) {
+        if sum > 0.0 {
+            let inv = 1.0 / sum;
+            row.iter_mut().for_each(|x| *x *= inv);
         }
-        i0 = i1;
+    }
+}
+
+/// One head of one long segment on faer, in f32. [`rows_times`] computes each row independently
+/// of the others: a row's products have the same shapes on the traced and the serving path and
+/// its result depends on its position alone (batching changes nothing either). The products run
+/// on this task's thread: the heads are already spread over the pool.
+fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
+    let Head { seg, col, head_dim, .. } = head;
+    let qh = gather(q, seg.q_start, seg.q_len, col, head_dim);
+    let kh = gather(k, seg.k_start, seg.k_len, col, head_dim);
+    let vh = gather(v, seg.k_start, seg.k_len, col, head_dim);
+    let mut out = vec![0.0; seg.q_len * head_dim];
+    let (mut scores, mut sums) = (Vec::new(), Vec::new());
+    for (i0, i1, keys) in head.blocks() {
+        if keys == 0 {
+            continue;
+        }
+        let rows = i1 - i0;
+        scores.clear();
+        scores.resize(rows * keys, 0.0);
+        let key_rows = MatRef::from_row_major_slice(&kh[..keys * head_dim], keys, head_dim);
+        rows_times(
+            &qh[i0 * head_dim..i1 * head_dim],
+            rows,
+            key_rows.transpose(),
+            head.scale,
+            &mut scores,
+        );
+        head.softmax(&mut scores, keys, i0, &mut sums);
+        let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
+        let block = &mut out[i0 * head_dim..i1 * head_dim];
+        rows_times(&scores, rows, values, 1.0, block);
+        normalise(block, head_dim, &sums);
     }
     out
 }
+
+/// One head of one long segment on the AMX kernel with split bf16 operands ([`Products`],
+/// [`vla_kernels::SplitWeight`]).
+///
+/// Each head's keys and values are packed once, as the weights of the `q·kᵀ` and `p·v`
+/// products: in one piece under a bidirectional mask, in chunks of [`QUERY_BLOCK`] keys under a
+/// causal one, so that a query block multiplies exactly the chunks it may see. The scale is
+/// applied to the queries before the product. Every row is computed by the same sequence of
+/// products whatever rows it shares them with (the kernel's rows are independent and its
+/// summation order does not depend on their number), which keeps the traced and serving paths
+/// and batching bit-identical as on faer.
+fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
+    let Head { seg, col, head_dim, .. } = head;
+    let d = head_dim;
+    let chunk = match head.mask {
+        AttentionMask::Bidirectional => seg.k_len,
+        AttentionMask::Causal => QUERY_BLOCK,
+    };
+    let chunks: Vec<(SplitWeight, SplitWeight)> = (0..seg.k_len.div_ceil(chunk))
+        .map(|c| {
+            let len = chunk.min(seg.k_len - c * chunk);
+            let start = seg.k_start + c * chunk;
+            let keys = SplitWeight::from_f32(&gather(k, start, len, col, d), len, d, KernelKind::Amx);
+            let values = gather(v, start, len, col, d);
+            let values = SplitWeight::from_f32_k_major(&values, d, len, KernelKind::Amx);
+            (keys.expect(SPLIT_SHAPES), values.expect(SPLIT_SHAPES))
+        })
+        .collect();
+    let mut out = vec![0.0; seg.q_len * d];
+    let (mut queries, mut staged, mut scores, mut sums) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (i0, i1, keys) in head.blocks() {
+        if keys == 0 {
+            continue;
+        }
+        let rows = i1 - i0;
+        queries.clear();
+        for i in i0..i1 {
+            let at = (seg.q_start + i) * q.stride + q.offset + col;
+            queries.extend(q.data[at..at + d].iter().map(|x| x * head.scale));
+        }
+        scores.clear();
+        scores.resize(rows * keys, 0.0);
+        let visible = &chunks[..keys.div_ceil(chunk)];
+        if let [(key_chunk, _)] = visible {
+            matmul_split_on_this_thread(&queries, rows, key_chunk, &mut scores, false)
+                .expect(SPLIT_SHAPES);
+        } else {
+            for (c, (key_chunk, _)) in visible.iter().enumerate() {
+                let len = key_chunk.n();
+                staged.clear();
+                staged.resize(rows * len, 0.0);
+                matmul_split_on_this_thread(&queries, rows, key_chunk, &mut staged, false)
+                    .expect(SPLIT_SHAPES);
+                for (row, part) in scores.chunks_exact_mut(keys).zip(staged.chunks_exact(len)) {
+                    row[c * chunk..c * chunk + len].copy_from_slice(part);
+                }
+            }
+        }
+        head.softmax(&mut scores, keys, i0, &mut sums);
+        let block = &mut out[i0 * d..i1 * d];
+        if let [(_, value_chunk)] = visible {
+            matmul_split_on_this_thread(&scores, rows, value_chunk, block, false)
+                .expect(SPLIT_SHAPES);
+        } else {
+            for (c, (_, value_chunk)) in visible.iter().enumerate() {
+                let len = value_chunk.k();
+                staged.clear();
+                for row in scores.chunks_exact(keys) {
+                    staged.extend_from_slice(&row[c * chunk..c * chunk + len]);
+                }
+                matmul_split_on_this_thread(&staged, rows, value_chunk, block, c > 0)
+                    .expect(SPLIT_SHAPES);
+            }
+        }
+        normalise(block, d, &sums);
+    }
+    out
+}
+
+/// Why the split products cannot fail: [`Products::usable`] lets them run only where AMX does
+/// and on non-empty heads, a chunk's keys and the head width are far inside the kernels' limits,
+/// and every operand is sized from the same `rows`, chunk length and head width.
+const SPLIT_SHAPES: &str = "split attention operands are sized by construction";
 
 /// `out[m × n] = alpha · a[m × k] · b[k × n]` on this thread, every row computed the same way
 /// whatever `m` is: faer's blocked kernel does that for m ≥ 2 but sends a lone row down a
@@ -374,44 +542,69 @@ mod tests {
             .collect()
     }
 
+    /// Every kind of products that can run here: f32 always, split bf16 where AMX does (a
+    /// machine without it says so and checks f32 alone).
+    fn every_products() -> Vec<Products> {
+        let split = Products::SplitBf16.usable(1);
+        if split == Products::F32 {
+            println!("no AMX here: split-bf16 attention falls back to f32 and is not compared");
+            return vec![Products::F32];
+        }
+        vec![Products::F32, split]
+    }
+
     #[test]
-    fn matches_the_definition_for_both_masks_schedules_and_query_subsets() {
+    fn matches_the_definition_for_both_masks_schedules_products_and_query_subsets() {
         // Up to SHORT_KEYS keys (head width a multiple of 16, on AVX-512) take the
         // transposed-key rows, other sequences up to DIRECT_KEYS the direct schedule's rows,
-        // longer ones the per-head GEMMs in query blocks (150 keys: three of them).
-        for (lk, d) in [
-            (7, 4),
-            (15, 64),
-            (SHORT_KEYS, 16),
-            (9, 6),
-            (DIRECT_KEYS, 8),
-            (DIRECT_KEYS + 9, 8),
-            (150, 8),
-        ] {
-            let k = data(lk * d, 1);
-            let v = data(lk * d, 2);
-            for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {
-                let q = data(lq * d, 3);
-                let mask = if causal {
-                    AttentionMask::Causal
-                } else {
-                    AttentionMask::Bidirectional
+        // longer ones the per-head products in query blocks (150 keys: three blocks and a
+        // partial key chunk; 600 keys at the LLM's head width: ten).
+        for products in every_products() {
+            // Split bf16 keeps ~16 significand bits: it misses the definition by ~1e-5 here,
+            // plain bf16 products (no `lo` parts) by ~3e-3.
+            let mut worst = 0.0f32;
+            for (lk, d) in [
+                (7, 4),
+                (15, 64),
+                (SHORT_KEYS, 16),
+                (9, 6),
+                (DIRECT_KEYS, 8),
+                (DIRECT_KEYS + 9, 8),
+                (150, 8),
+                (600, 128),
+            ] {
+                let k = data(lk * d, 1);
+                let v = data(lk * d, 2);
+                let tolerance = match products {
+                    Products::F32 => 1e-5,
+                    Products::SplitBf16 => 1e-4,
                 };
-                let seg = Segment {
-                    q_start: 0,
-                    q_len: lq,
-                    k_start: 0,
-                    k_len: lk,
-                };
-                let got = attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
-                let want = slow(&q, &k, &v, lq, lk, d, causal);
-                for (g, w) in got.iter().zip(&want) {
-                    assert!(
-                        (g - w).abs() < 1e-5,
-                        "lk={lk} lq={lq} causal={causal}: {g} vs {w}"
-                    );
+                for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {
+                    let q = data(lq * d, 3);
+                    let mask = if causal {
+                        AttentionMask::Causal
+                    } else {
+                        AttentionMask::Bidirectional
+                    };
+                    let seg = Segment {
+                        q_start: 0,
+                        q_len: lq,
+                        k_start: 0,
+                        k_len: lk,
+                    };
+                    let (q, k, v) = (plain(&q, d), plain(&k, d), plain(&v, d));
+                    let got = attention(q, k, v, &[seg], 1, d, mask, products);
+                    let want = slow(q.data, k.data, v.data, lq, lk, d, causal);
+                    for (g, w) in got.iter().zip(&want) {
+                        worst = worst.max((g - w).abs());
+                        assert!(
+                            (g - w).abs() < tolerance,
+                            "{products:?} lk={lk} lq={lq} causal={causal}: {g} vs {w}"
+                        );
+                    }
                 }
             }
+            println!("{products:?}: worst |error| {worst:e}");
         }
     }
 
@@ -428,7 +621,10 @@ mod tests {
                 })
                 .collect()
         };
-        for lk in [DIRECT_KEYS + 9, 150, 600] {
+        for (lk, products) in [DIRECT_KEYS + 9, 150, 600]
+            .into_iter()
+            .flat_map(|lk| every_products().into_iter().map(move |p| (lk, p)))
+        {
             let (k, v, q) = (noise(lk * d, 1), noise(lk * d, 2), noise(lk * d, 3));
             for mask in [AttentionMask::Causal, AttentionMask::Bidirectional] {
                 let whole = Segment {
@@ -445,6 +641,7 @@ mod tests {
                     1,
                     d,
                     mask,
+                    products,
                 );
                 for tail in [1, 2, 20, 64, lk - 1] {
                     let seg = Segment {
@@ -452,9 +649,13 @@ mod tests {
                         q_len: tail,
                         ..whole
                     };
-                    let got =
-                        attention(plain(&q, d), plain(&k, d), plain(&v, d), &[seg], 1, d, mask);
-                    assert_eq!(got, all[(lk - tail) * d..], "lk={lk} tail={tail} {mask:?}");
+                    let (q, k, v) = (plain(&q, d), plain(&k, d), plain(&v, d));
+                    let got = attention(q, k, v, &[seg], 1, d, mask, products);
+                    assert_eq!(
+                        got,
+                        all[(lk - tail) * d..],
+                        "{products:?} lk={lk} tail={tail} {mask:?}"
+                    );
                 }
             }
         }
@@ -462,65 +663,56 @@ mod tests {
 
     #[test]
     fn packed_segments_do_not_see_each_other() {
-        // Two sequences of lengths 3 and 5, two heads, fused qkv rows of width 3·2·d.
-        let (d, heads) = (2, 2);
+        // Sequences of 3 (direct schedule), 70 and 150 keys (query blocks), two heads, fused
+        // qkv rows of width 3·2·d.
+        let (d, heads) = (8, 2);
         let width = heads * d;
-        let rows = 8;
+        let lens = [3, 70, 150];
+        let rows: usize = lens.iter().sum();
         let qkv = data(rows * 3 * width, 5);
         let view = |offset| RowView {
             data: &qkv,
             stride: 3 * width,
             offset,
         };
-        let segs = [
-            Segment {
-                q_start: 0,
-                q_len: 3,
-                k_start: 0,
-                k_len: 3,
-            },
-            Segment {
-                q_start: 3,
-                q_len: 5,
-                k_start: 3,
-                k_len: 5,
-            },
-        ];
-        let packed = attention(
-            view(0),
-            view(width),
-            view(2 * width),
-            &segs,
-            heads,
-            d,
-            AttentionMask::Causal,
-        );
-        for seg in segs {
-            let alone_rows = &qkv[seg.q_start * 3 * width..(seg.q_start + seg.q_len) * 3 * width];
-            let v = |offset| RowView {
-                data: alone_rows,
-                stride: 3 * width,
-                offset,
-            };
-            let one = Segment {
-                q_start: 0,
-                q_len: seg.q_len,
-                k_start: 0,
-                k_len: seg.k_len,
-            };
-            let alone = attention(
-                v(0),
-                v(width),
-                v(2 * width),
-                &[one],
-                heads,
-                d,
-                AttentionMask::Causal,
-            );
-            assert_eq!(
-                &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],
-                &alone[..]
-            );
+        let segs: Vec<Segment> = lens
+            .iter()
+            .scan(0, |start, &len| {
+                let seg = Segment {
+                    q_start: *start,
+                    q_len: len,
+                    k_start: *start,
+                    k_len: len,
+                };
+                *start += len;
+                Some(seg)
+            })
+            .collect();
+        for products in every_products() {
+            let (q, k, v) = (view(0), view(width), view(2 * width));
+            let packed = attention(q, k, v, &segs, heads, d, AttentionMask::Causal, products);
+            for &seg in &segs {
+                let alone_rows =
+                    &qkv[seg.q_start * 3 * width..(seg.q_start + seg.q_len) * 3 * width];
+                let v = |offset| RowView {
+                    data: alone_rows,
+                    stride: 3 * width,
+                    offset,
+                };
+                let one = Segment {
+                    q_start: 0,
+                    q_len: seg.q_len,
+                    k_start: 0,
+                    k_len: seg.k_len,
+                };
+                let mask = AttentionMask::Causal;
+                let alone = attention(v(0), v(width), v(2 * width), &[one], heads, d, mask, products);
+                assert_eq!(
+                    &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],
+                    &alone[..],
+                    "{products:?} {seg:?}"
+                );
+            }
         }
     }
 }

@@ -1,0 +1,145 @@
+//! Split-bf16 products: near-f32 accuracy from the bf16 units, for products of two activations.
+//!
+//! Owns [`SplitWeight`] and [`matmul_split_on_this_thread`]. Every f32 operand `x` is taken as
+//! `hi + lo` with `hi = bf16(x)` and `lo = bf16(x − hi)`, and the product as
+//! `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16 term dropped, `lo_a·lo_w`, and the rounding
+//! of the `lo` parts leave about 16 of f32's 24 significand bits, 256 times closer to the f32
+//! product than one bf16 product. The three terms are one product over a threefold reduction:
+//! the weight is packed once as `[hi | hi | lo]` and each row of `a` converted as
+//! `[hi | lo | hi]` (each part padded to 32), so a split product costs three bf16 products and
+//! no extra pass. On AMX that is still several times faster than f32 FMAs; attention uses it
+//! for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
+
+use crate::pack::{PackedWeight, Rows, Source, Split};
+use crate::{check_lengths, kernel_available, KernelError, KernelKind};
+
+/// A weight `[n × k]` packed in three parts for split products.
+///
+/// Memory: `⌈n/16⌉·16 × 3·⌈k/32⌉·32` bf16 values, three times a [`PackedWeight`].
+pub struct SplitWeight {
+    packed: PackedWeight,
+    split: Split,
+}
+
+impl std::fmt::Debug for SplitWeight {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SplitWeight")
+            .field("n", &self.n())
+            .field("k", &self.k())
+            .field("kind", &self.kind())
+            .finish()
+    }
+}
+
+impl SplitWeight {
+    /// Packs the weight whose output `j` has its `k` inputs at `w[j·row_stride ..][..k]` (a
+    /// row-major `[n × k]` matrix when `row_stride == k`, or columns of a wider one), for the
+    /// kernel `kind`. Errors: [`KernelError::Dimension`] when `n` or `k` is 0 or above 2²⁴ or
+    /// `row_stride < k`, [`KernelError::WeightLength`] when `w` ends before the last row does,
+    /// [`KernelError::Unavailable`] when `kind` cannot run here.
+    pub fn from_rows(
+        w: &[f32],
+        row_stride: usize,
+        n: usize,
+        k: usize,
+        kind: KernelKind,
+    ) -> Result<Self, KernelError> {
+        let rows = Rows {
+            data: w,
+            stride: row_stride,
+            exact: false,
+        };
+        Self::pack(Source::F32(rows), n, k, kind)
+    }
+
+    /// Like [`SplitWeight::from_rows`] for a weight given transposed: input `i`'s `n` outputs at
+    /// `wt[i·row_stride ..][..n]` (the right-hand side `B` of `a · B`, row-major `[k × n]` when
+    /// `row_stride == n`).
+    pub fn from_k_major_rows(
+        wt: &[f32],
+        row_stride: usize,
+        n: usize,
+        k: usize,
+        kind: KernelKind,
+    ) -> Result<Self, KernelError> {
+        let rows = Rows {
+            data: wt,
+            stride: row_stride,
+            exact: false,
+        };
+        Self::pack(Source::F32KMajor(rows), n, k, kind)
+    }
+
+    fn pack(source: Source, n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
+        let split = Split::new(k);
+        Ok(SplitWeight {
+            packed: PackedWeight::pack(source, n, k, Some(split), kind)?,
+            split,
+        })
+    }
+
+    /// Output features.
+    pub fn n(&self) -> usize {
+        self.packed.n()
+    }
+
+    /// Input features (of the weight, not of its packed parts).
+    pub fn k(&self) -> usize {
+        self.split.k
+    }
+
+    /// The kernel the product runs on.
+    pub fn kind(&self) -> KernelKind {
+        self.packed.kind()
+    }
+}
+
+/// `out[m×n] (+)= a[m×k] · Wᵀ` as a split product (see the module docs), on the calling thread:
+/// for callers that already spread their work over the pool, as attention does with its heads.
+/// Rows are computed independently and in the same order whatever `m` is.
+///
+/// Errors as [`crate::matmul_bf16`], with `k` the weight's own depth.
+pub fn matmul_split_on_this_thread(
+    a: &[f32],
+    m: usize,
+    w: &SplitWeight,
+    out: &mut [f32],
+    accumulate: bool,
+) -> Result<(), KernelError> {
+    let packed = &w.packed;
+    check_lengths(a.len(), out.len(), m, packed.n(), w.split.k)?;
+    kernel_available(packed.kind())?;
+    if m == 0 {
+        return Ok(());
+    }
+    let split = w.split;
+    match packed.kind() {
+        // SAFETY: the portable kernel needs no CPU feature; lengths were checked against m, n, k.
+        KernelKind::Portable => unsafe {
+            crate::driver::run_split::<crate::portable::Portable>(
+                a, m, split, packed, out, accumulate,
+            )
+        },
+        // SAFETY: AVX-512 BF16 detection passed just above; lengths checked.
+        #[cfg(target_arch = "x86_64")]
+        KernelKind::Avx512Bf16 => unsafe {
+            crate::driver::run_split::<crate::avx512::Avx512Bf16>(
+                a, m, split, packed, out, accumulate,
+            )
+        },
+        // SAFETY: AMX detection (CPU flags, XCR0, Linux permission) passed just above; lengths
+        // checked.
+        #[cfg(target_arch = "x86_64")]
+        KernelKind::Amx => unsafe {
+            crate::driver::run_split::<crate::amx::Amx>(a, m, split, packed, out, accumulate)
+        },
+        #[cfg(not(target_arch = "x86_64"))]
+        other => {
+            return Err(KernelError::Unavailable {
+                kind: other,
+                reason: "not built for this architecture".into(),
+            })
+        }
+    }
+    Ok(())
+}
