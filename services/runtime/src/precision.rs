@@ -8,8 +8,11 @@
 //! `Bf16` implements spec foundry-vla.md §"Precision" ("amp_bf16": autocast bf16 at inference):
 //! the operations torch's CPU autocast runs in bf16 — Linear and the patch convolution — multiply
 //! bf16-rounded activations by bf16 weights with f32 accumulation. Everything autocast leaves in
-//! f32 stays f32 here: LayerNorm, softmax and the attention products, activation functions, the
-//! residual streams, the sampler state, embedding lookups and the time table. Linear outputs and
+//! f32 stays f32 here: LayerNorm, softmax, activation functions, the residual streams, the
+//! sampler state, embedding lookups and the time table. The attention products stay f32 too,
+//! except on AMX, where the long sequences' ones are split-bf16 products of about 16
+//! significand bits ([`Products`](crate::layers::attention::Products)), 256 times closer to f32
+//! than a bf16 product. Linear outputs and
 //! biases stay f32 too (torch rounds them to bf16), so this path sits closer to the fp32
 //! reference than torch's own autocast does. Both precisions compute the activations (GELU,
 //! SiLU), the softmax and LayerNorm the same way, in f32 with the vectorised forms of

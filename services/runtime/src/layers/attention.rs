@@ -11,10 +11,11 @@
 //! layer needs on the serving path.
 //!
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
-//! projection output is read in place. Everything runs in f32 in both precisions (bf16
-//! operands here moved the tiny golden sets' bf16 actions past the reference's own autocast
-//! drift for a few percent of a replan), and the softmax is the vectorised one of
-//! [`fastmath`] in both.
+//! projection output is read in place. Scores, softmax and outputs are f32 in both precisions
+//! (the softmax is the vectorised one of [`fastmath`]); what [`Products`] chooses is how the long
+//! schedule's two products are computed: on faer in f32, or, for bf16 models on AMX, as
+//! split-bf16 products that keep about 16 significand bits (plain bf16 operands here moved the
+//! tiny golden sets' bf16 actions past the reference's own autocast drift).
 //!
 //! Every sequence is one rayon task, with one of two schedules chosen by its own length (never
 //! by what it is batched with, so batching leaves results bit-identical):
@@ -26,8 +27,8 @@
 //!   into a `[head_dim, 16]` block, so that a query's scores for all keys build up in one
 //!   register instead of one horizontal sum per key ([`fastmath::ShortRows`]).
 //! - **long sequences** (the LLM's prompt, the ViT): each head is a nested rayon task whose
-//!   `q·kᵀ` and `p·v` run on faer in blocks of 64 query positions, each block against only the
-//!   keys it may see; one block's scores are the only thing materialised.
+//!   `q·kᵀ` and `p·v` run in blocks of 64 query positions, each block against only the keys it
+//!   may see; one block's scores are the only thing materialised.
 
 use rayon::prelude::*;
 
@@ -52,13 +53,12 @@ pub enum Products {
     /// faer in f32.
     #[default]
     F32,
-    /// The AMX tile unit, with each f32 operand `x` split into `hi = bf16(x)` and
-    /// `lo = bf16(x − hi)` and each product taken as `hi·hi + lo·hi + hi·lo` (one bf16 product
-    /// over a threefold reduction, f32 accumulation). That keeps about 16 of f32's 24 significand
-    /// bits, 256 times closer to f32 than a plain bf16 product, at three times the work of one
-    /// on a unit that does bf16 an order of magnitude faster than f32 FMAs (the products were a
-    /// tenth of the LLM's and a seventh of the ViT's bf16 time on faer). Only values of this
-    /// variant that [`Products::for_kernel`] hands out exist on machines with AMX.
+    /// The AMX tile unit, as split-bf16 products ([`vla_kernels::SplitWeight`]): each operand
+    /// split into a bf16 head and a bf16 remainder, three bf16 products in one reduction with
+    /// f32 accumulation, about 16 of f32's 24 significand bits. Each head's keys and values are
+    /// packed once per layer. Against faer on one layer's attention (`cargo run --release -p
+    /// vla-runtime --example attention_bench`): 1.3–1.6× as fast on the ViT's, 1.1–1.3× on the
+    /// LLM's. Runs as [`Products::F32`] where AMX is missing.
     SplitBf16,
 }
 
@@ -96,6 +96,14 @@ pub struct RowView<'a> {
     pub stride: usize,
     /// Column where this tensor (head 0) starts.
     pub offset: usize,
+}
+
+impl<'a> RowView<'a> {
+    /// Everything from column `col` of the tensor in row `r` on: that row's values first, then
+    /// the rows after it, `stride` apart.
+    fn starting_at(&self, r: usize, col: usize) -> &'a [f32] {
+        &self.data[r * self.stride + self.offset + col..]
+    }
 }
 
 /// Where one sequence's queries and keys sit in the packed rows.
@@ -354,7 +362,9 @@ fn normalise(block: &mut [f32], head_dim: usize, sums: &[f32]) {
 /// its result depends on its position alone (batching changes nothing either). The products run
 /// on this task's thread: the heads are already spread over the pool.
 fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
-    let Head { seg, col, head_dim, .. } = head;
+    let Head {
+        seg, col, head_dim, ..
+    } = head;
     let qh = gather(q, seg.q_start, seg.q_len, col, head_dim);
     let kh = gather(k, seg.k_start, seg.k_len, col, head_dim);
     let vh = gather(v, seg.k_start, seg.k_len, col, head_dim);
@@ -395,7 +405,9 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
 /// summation order does not depend on their number), which keeps the traced and serving paths
 /// and batching bit-identical as on faer.
 fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
-    let Head { seg, col, head_dim, .. } = head;
+    let Head {
+        seg, col, head_dim, ..
+    } = head;
     let d = head_dim;
     let chunk = match head.mask {
         AttentionMask::Bidirectional => seg.k_len,
@@ -405,9 +417,9 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f
         .map(|c| {
             let len = chunk.min(seg.k_len - c * chunk);
             let start = seg.k_start + c * chunk;
-            let keys = SplitWeight::from_f32(&gather(k, start, len, col, d), len, d, KernelKind::Amx);
-            let values = gather(v, start, len, col, d);
-            let values = SplitWeight::from_f32_k_major(&values, d, len, KernelKind::Amx);
+            let (keys, values) = (k.starting_at(start, col), v.starting_at(start, col));
+            let keys = SplitWeight::from_rows(keys, k.stride, len, d, KernelKind::Amx);
+            let values = SplitWeight::from_k_major_rows(values, v.stride, d, len, KernelKind::Amx);
             (keys.expect(SPLIT_SHAPES), values.expect(SPLIT_SHAPES))
         })
         .collect();
@@ -706,7 +718,16 @@ mod tests {
                     k_len: seg.k_len,
                 };
                 let mask = AttentionMask::Causal;
-                let alone = attention(v(0), v(width), v(2 * width), &[one], heads, d, mask, products);
+                let alone = attention(
+                    v(0),
+                    v(width),
+                    v(2 * width),
+                    &[one],
+                    heads,
+                    d,
+                    mask,
+                    products,
+                );
                 assert_eq!(
                     &packed[seg.q_start * width..(seg.q_start + seg.q_len) * width],
                     &alone[..],

@@ -31,6 +31,7 @@ use std::ops::Range;
 use std::sync::Mutex;
 
 use crate::alloc::ScratchBuf;
+use crate::layers::attention::Products;
 use crate::layers::{fastmath, LayerNorm, Linear, Rope};
 use crate::precision::{KernelKind, Precision};
 use crate::team::{balanced_ranges, lock, Member};
@@ -223,7 +224,8 @@ impl ShardedTransformer {
                 n_rows,
                 scratch.qkv.sized(n_rows * 3 * width),
             );
-            attend(&self.cfg, &layer.rope, shard.heads, rows, scratch);
+            let products = Products::for_kernel(shard.in_proj.kernel());
+            attend(&self.cfg, &layer.rope, shard.heads, rows, products, scratch);
             shard.out_proj.forward_into(
                 scratch.attn.get(q_rows * width),
                 q_rows,

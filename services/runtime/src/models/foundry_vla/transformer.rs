@@ -13,7 +13,7 @@
 //! rows alone; keys and values still cover the whole sequence.
 
 use crate::alloc::ScratchBuf;
-use crate::layers::attention::{attention_into, AttentionMask, RowView, Segment};
+use crate::layers::attention::{attention_into, AttentionMask, Products, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::rope::RopeTable;
 use crate::layers::{LayerNorm, Linear, Rope};
@@ -182,7 +182,15 @@ impl Transformer {
             scratch.qkv.sized(n_rows * 3 * d),
         );
         let n = rows.q_rows * d;
-        attend(&self.cfg, &block.rope, self.cfg.heads, rows, scratch);
+        let products = Products::for_kernel(block.in_proj.kernel());
+        attend(
+            &self.cfg,
+            &block.rope,
+            self.cfg.heads,
+            rows,
+            products,
+            scratch,
+        );
         let proj = scratch.proj.sized(n);
         block
             .out_proj
@@ -296,6 +304,7 @@ pub(super) fn attend(
     rope: &Rope,
     heads: usize,
     rows: &LayerRows,
+    products: Products,
     scratch: &mut Scratch,
 ) {
     let width = heads * cfg.head_dim();
@@ -336,6 +345,7 @@ pub(super) fn attend(
         heads,
         cfg.head_dim(),
         mask,
+        products,
         scratch.attn.sized(rows.q_rows * width),
     );
 }

@@ -14,7 +14,7 @@
 
 use super::MAX_PASS_ROWS;
 use crate::alloc::ScratchBuf;
-use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::attention::{attention, AttentionMask, Products, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::patch_embed::PatchEmbed;
 use crate::layers::pixel_shuffle::pixel_shuffle;
@@ -84,6 +84,7 @@ impl VitBlock {
             cfg.heads,
             d / cfg.heads,
             AttentionMask::Bidirectional,
+            Products::for_kernel(self.qkv.kernel()),
         );
         let projected = scratch.out.sized(rows * d);
         self.out_proj.forward_into(&attn, rows, projected);

@@ -18,7 +18,7 @@
 //! row of the task table and keeps only the `[tasks, 2D]` result; since every product here is
 //! row-independent, the folded rows are bitwise the ones the MLP gives per request.
 
-use crate::layers::attention::{attention, AttentionMask, RowView, Segment};
+use crate::layers::attention::{attention, AttentionMask, Products, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::{LayerNorm, Linear};
 use crate::trace::{record, Trace};
@@ -215,6 +215,7 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
+            Products::for_kernel(self.qkv_non_act.kernel()),
         );
         let vis_attn = self.proj_non_act.forward(&vis_attn, vis_rows);
 
@@ -236,6 +237,7 @@ impl VatBlock {
             heads,
             hd,
             AttentionMask::Bidirectional,
+            Products::for_kernel(self.q_act.kernel()),
         );
         let act_attn = self.proj_act.forward(&act_attn, act_rows);
         record(&mut trace, |t| {
