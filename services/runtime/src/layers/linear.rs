@@ -346,44 +346,105 @@ impl Linear {
     /// Like [`forward`](Self::forward), writing into `out` (`[rows, out]`). `x` must hold
     /// `rows × in` values and `out` `rows × out`: callers size both from the same `rows`.
     pub fn forward_into(&self, x: &[f32], rows: usize, out: &mut [f32]) {
-        match &self.weight {
-            Weight::F32(w) => {
-                matmul_transposed(x, rows, self.in_features, w, self.out_features, out, false)
-            }
-            Weight::F32Packed(packed) => {
-                if let Err(e) = matmul_f32(x, rows, packed, out, false) {
-                    // As for bf16 below: only a violated length contract gets here.
-                    debug_assert!(false, "f32 Linear({rows}×{}): {e}", self.in_features);
-                    out.fill(f32::NAN);
-                    return;
+        self.product(x, rows, out);
+        self.finish_rows(out, None);
+    }
+
+    /// `residual += x · Wᵀ + b`, the product and its bias first (as the reference adds a
+    /// layer's output to its residual stream: accumulating the product onto the residual inside
+    /// the kernel rounded at the residual's magnitude and moved the f32 LLM's layer outputs from
+    /// 0.11 to 0.19 of the golden tolerance). `product` (`[rows, out]`) receives `x · Wᵀ`; the
+    /// bias and the residual are then added in one pass over the rows, split over the pool.
+    pub fn forward_add_into(
+        &self,
+        x: &[f32],
+        rows: usize,
+        product: &mut [f32],
+        residual: &mut [f32],
+    ) {
+        self.product(x, rows, product);
+        let add = |(res, prod): (&mut [f32], &[f32])| match &self.bias {
+            Some(bias) => {
+                for ((r, p), b) in res.iter_mut().zip(prod).zip(bias) {
+                    *r += *p + b;
                 }
             }
-            Weight::Bf16(packed) => {
-                if let Err(e) = matmul_bf16(x, rows, packed, out, false) {
-                    // Only a violated length contract (a bug in the caller, which the f32 path's
-                    // faer views would assert on) or an unavailable kernel (ruled out when the
-                    // weight was packed) gets here: make it loud in debug builds and poison the
-                    // output in release ones rather than hand back stale values.
-                    debug_assert!(false, "bf16 Linear({rows}×{}): {e}", self.in_features);
-                    out.fill(f32::NAN);
-                    return;
+            None => {
+                for (r, p) in res.iter_mut().zip(prod) {
+                    *r += p;
                 }
             }
+        };
+        let width = self.out_features;
+        if residual.len() >= BIAS_PARALLEL_MIN {
+            residual
+                .par_chunks_exact_mut(width)
+                .zip(product.par_chunks_exact(width))
+                .for_each(add);
+        } else {
+            residual
+                .chunks_exact_mut(width)
+                .zip(product.chunks_exact(width))
+                .for_each(add);
         }
-        if let Some(bias) = &self.bias {
-            let add = |row: &mut [f32]| {
+    }
+
+    /// Like [`forward_into`](Self::forward_into), then `activation` on every output row in the
+    /// same pass as the bias, while the row is still in cache (the ViT's 25 MB MLP hidden layer
+    /// took two passes).
+    pub fn forward_activated_into(
+        &self,
+        x: &[f32],
+        rows: usize,
+        out: &mut [f32],
+        activation: fn(&mut [f32]),
+    ) {
+        self.product(x, rows, out);
+        self.finish_rows(out, Some(activation));
+    }
+
+    /// `out = x · Wᵀ` on this layer's kernel.
+    fn product(&self, x: &[f32], rows: usize, out: &mut [f32]) {
+        let result = match &self.weight {
+            Weight::F32(w) => {
+                matmul_transposed(x, rows, self.in_features, w, self.out_features, out, false);
+                Ok(())
+            }
+            Weight::F32Packed(packed) => matmul_f32(x, rows, packed, out, false),
+            Weight::Bf16(packed) => matmul_bf16(x, rows, packed, out, false),
+        };
+        if let Err(e) = result {
+            // Only a violated length contract (a bug in the caller, which the faer path's views
+            // would assert on) or an unavailable kernel (ruled out when the weight was packed)
+            // gets here: make it loud in debug builds and poison the output in release ones
+            // rather than hand back stale values.
+            debug_assert!(false, "Linear({rows}×{}): {e}", self.in_features);
+            out.fill(f32::NAN);
+        }
+    }
+
+    /// Adds the bias to every row of `out`, then applies `activation` to it.
+    fn finish_rows(&self, out: &mut [f32], activation: Option<fn(&mut [f32])>) {
+        if self.bias.is_none() && activation.is_none() {
+            return;
+        }
+        let finish = |row: &mut [f32]| {
+            if let Some(bias) = &self.bias {
                 for (y, b) in row.iter_mut().zip(bias) {
                     *y += b;
                 }
-            };
-            // One add per element, independent of the others: splitting rows over the pool
-            // changes no result. Large outputs (the ViT's 2048 × 3072) took 5% of a bf16 vision
-            // pass on one thread.
-            if out.len() >= BIAS_PARALLEL_MIN {
-                out.par_chunks_exact_mut(self.out_features).for_each(add);
-            } else {
-                out.chunks_exact_mut(self.out_features).for_each(add);
             }
+            if let Some(activation) = activation {
+                activation(row);
+            }
+        };
+        // Each row independently of the others: splitting rows over the pool changes no
+        // result. Large outputs (the ViT's 2048 × 3072) took 5% of a bf16 vision pass on one
+        // thread.
+        if out.len() >= BIAS_PARALLEL_MIN {
+            out.par_chunks_exact_mut(self.out_features).for_each(finish);
+        } else {
+            out.chunks_exact_mut(self.out_features).for_each(finish);
         }
     }
 }
@@ -391,6 +452,7 @@ impl Linear {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::layers::fastmath;
 
     /// The definition, one dot product at a time, in f64.
     fn slow_linear(
@@ -433,6 +495,37 @@ mod tests {
                     "{f} vs {s} at {rows}x{inp}x{out}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn residual_and_activated_forms_equal_the_plain_product_plus_the_extra_step() {
+        let (rows, inp, out) = (37, 70, 45);
+        let x: Vec<f32> = (0..rows * inp)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) / 50.0)
+            .collect();
+        let w: Vec<f32> = (0..out * inp)
+            .map(|i| ((i * 53 % 97) as f32 - 48.0) / 48.0)
+            .collect();
+        let b: Vec<f32> = (0..out).map(|i| i as f32 * 0.1 - 2.0).collect();
+        let residual: Vec<f32> = (0..rows * out).map(|i| (i % 13) as f32 - 6.0).collect();
+        let f32_layer = Linear::from_parts(w, Some(b), inp, out);
+        let mut layers = vec![f32_layer.clone()];
+        for kind in crate::precision::available_kernels() {
+            layers.push(f32_layer.clone().into_bf16(kind).unwrap());
+        }
+        for layer in layers {
+            let plain = layer.forward(&x, rows);
+            let mut added = residual.clone();
+            let mut product = vec![0.0; rows * out];
+            layer.forward_add_into(&x, rows, &mut product, &mut added);
+            let want: Vec<f32> = residual.iter().zip(&plain).map(|(r, p)| r + p).collect();
+            assert_eq!(added, want, "{:?}", layer.kernel());
+            let mut activated = vec![0.0; rows * out];
+            layer.forward_activated_into(&x, rows, &mut activated, fastmath::gelu_tanh_chunk);
+            let mut want = plain.clone();
+            fastmath::gelu_tanh(&mut want);
+            assert_eq!(activated, want, "{:?}", layer.kernel());
         }
     }
 

@@ -191,16 +191,15 @@ impl Transformer {
             products,
             scratch,
         );
-        let proj = scratch.proj.sized(n);
-        block
-            .out_proj
-            .forward_into(scratch.attn.get(n), rows.q_rows, proj);
         // Residual: the query rows of x, in segment order, plus the projection, written into
         // the next layer's input (the buffer the layer before last returned).
         let mut y = query_rows(x, rows, d, std::mem::take(&mut scratch.spare));
-        for (a, b) in y.iter_mut().zip(proj.iter()) {
-            *a += b;
-        }
+        block.out_proj.forward_add_into(
+            scratch.attn.get(n),
+            rows.q_rows,
+            scratch.proj.sized(n),
+            &mut y,
+        );
         let q_rows = rows.q_rows;
         block.ffn_norm.forward_into(&y, scratch.normed.sized(n));
         block.w12.forward_into(
@@ -213,13 +212,12 @@ impl Transformer {
             f,
             scratch.gated.sized(q_rows * f),
         );
-        let mlp = scratch.mlp.sized(n);
-        block
-            .w3
-            .forward_into(scratch.gated.get(q_rows * f), q_rows, mlp);
-        for (a, b) in y.iter_mut().zip(mlp.iter()) {
-            *a += b;
-        }
+        block.w3.forward_add_into(
+            scratch.gated.get(q_rows * f),
+            q_rows,
+            scratch.proj.sized(n),
+            &mut y,
+        );
         y
     }
 }
@@ -375,7 +373,6 @@ pub struct Scratch {
     pub(super) proj: ScratchBuf,
     pub(super) fused: ScratchBuf,
     pub(super) gated: ScratchBuf,
-    pub(super) mlp: ScratchBuf,
     /// The buffer the next block writes its output into (the one before last's input).
     pub(super) spare: Vec<f32>,
     /// The rotary angles, shared by every layer with the same frequencies.

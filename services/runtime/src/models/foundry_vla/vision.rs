@@ -14,7 +14,7 @@
 
 use super::MAX_PASS_ROWS;
 use crate::alloc::ScratchBuf;
-use crate::layers::attention::{attention, AttentionMask, Products, RowView, Segment};
+use crate::layers::attention::{attention_into, AttentionMask, Products, RowView, Segment};
 use crate::layers::fastmath;
 use crate::layers::patch_embed::PatchEmbed;
 use crate::layers::pixel_shuffle::pixel_shuffle;
@@ -76,7 +76,7 @@ impl VitBlock {
             stride: 3 * d,
             offset,
         };
-        let attn = attention(
+        attention_into(
             view(0),
             view(d),
             view(2 * d),
@@ -85,24 +85,21 @@ impl VitBlock {
             d / cfg.heads,
             AttentionMask::Bidirectional,
             Products::for_kernel(self.qkv.kernel()),
+            scratch.attn.sized(rows * d),
         );
-        let projected = scratch.out.sized(rows * d);
-        self.out_proj.forward_into(&attn, rows, projected);
-        drop(attn);
-        for (a, b) in x.iter_mut().zip(projected.iter()) {
-            *a += b;
-        }
+        let product = scratch.out.sized(rows * d);
+        self.out_proj
+            .forward_add_into(scratch.attn.get(rows * d), rows, product, x);
         self.ln2.forward_into(x, scratch.normed.sized(rows * d));
-        let hidden = scratch.hidden.sized(rows * cfg.mlp_dim);
-        self.fc1
-            .forward_into(scratch.normed.get(rows * d), rows, hidden);
-        fastmath::gelu_tanh(hidden);
-        let projected = scratch.out.sized(rows * d);
+        self.fc1.forward_activated_into(
+            scratch.normed.get(rows * d),
+            rows,
+            scratch.hidden.sized(rows * cfg.mlp_dim),
+            fastmath::gelu_tanh_chunk,
+        );
+        let product = scratch.out.sized(rows * d);
         self.fc2
-            .forward_into(scratch.hidden.get(rows * cfg.mlp_dim), rows, projected);
-        for (a, b) in x.iter_mut().zip(projected.iter()) {
-            *a += b;
-        }
+            .forward_add_into(scratch.hidden.get(rows * cfg.mlp_dim), rows, product, x);
     }
 }
 
@@ -112,6 +109,7 @@ impl VitBlock {
 struct VitScratch {
     normed: ScratchBuf,
     qkv: ScratchBuf,
+    attn: ScratchBuf,
     hidden: ScratchBuf,
     out: ScratchBuf,
 }
