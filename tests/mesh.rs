@@ -25,7 +25,7 @@ struct Mesh {
     workers: Vec<Proc>,
     model: Arc<FoundryVla>,
     model_dir: std::path::PathBuf,
-    logs: std::path::PathBuf,
+    logs: Scratch,
 }
 
 impl Mesh {

@@ -124,7 +124,7 @@ struct Mesh {
     model_dir: PathBuf,
     mesh_config: PathBuf,
     hub_endpoint: String,
-    logs: PathBuf,
+    logs: common::Scratch,
 }
 
 /// The long-running processes (everything but one-shot fleets), by name.

@@ -13,7 +13,6 @@
 
 mod common;
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -33,7 +32,7 @@ struct Mesh {
     workers: Vec<Proc>,
     foundry: Arc<FoundryVla>,
     vat: Arc<VatModel>,
-    logs: PathBuf,
+    logs: Scratch,
 }
 
 impl Mesh {

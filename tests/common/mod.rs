@@ -13,15 +13,14 @@ use vla_runtime::models::foundry_vla::init::demo_prompt;
 use vla_runtime::models::foundry_vla::{FoundryVla, FoundryVlaConfig, SampleInputs};
 use vla_runtime::noise::gaussian_noise;
 
+#[path = "scratch.rs"]
+mod scratch_dir;
+// Each test binary uses its own subset of this harness.
+#[allow(unused_imports)]
+pub use scratch_dir::{scratch, Scratch};
+
 /// The binary under test.
 pub const BIN: &str = env!("CARGO_BIN_EXE_vla-mesh");
-
-/// A scratch folder unique to this test process and `name`.
-pub fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("vla-e2e-{}-{name}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("scratch dir");
-    dir
-}
 
 /// A tiny model folder written by `vla-mesh init-model` (the binary, not the library).
 pub fn tiny_model(root: &Path) -> PathBuf {

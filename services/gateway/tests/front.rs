@@ -5,11 +5,14 @@
 
 #[path = "../../../tests/policy_fixture/mod.rs"]
 mod policy_fixture;
+#[path = "../../../tests/common/scratch.rs"]
+mod scratch;
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use policy_fixture::{build, trace_calls, write_processor, PolicyFixture, TraceCall};
+use scratch::scratch;
 use vla_gateway::{load_policy, ActWindow, FrontConfig, GatewayError, PolicyFront, WindowImage};
 use vla_mesh_protocol::ErrorCode;
 use vla_policy::{PolicyLayout, PolicyOptions};
@@ -35,13 +38,6 @@ fn golden() -> Option<PathBuf> {
     None
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("vla-gateway-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn options() -> PolicyOptions {
     PolicyOptions::lbm_launch_defaults()
 }
@@ -49,7 +45,8 @@ fn options() -> PolicyOptions {
 #[test]
 fn a_complete_folder_loads_and_its_layout_matches_the_model() {
     let Some(golden) = golden() else { return };
-    let fx = build(&golden, &scratch("loads"));
+    let root = scratch("loads");
+    let fx = build(&golden, &root);
     let loaded = load_policy(&fx.policy, &fx.processor, options()).unwrap();
     assert_eq!(
         loaded.folder.checkpoint(),
@@ -153,7 +150,8 @@ fn front(fx: &PolicyFixture, session: zenoh::Session) -> PolicyFront {
 #[tokio::test(flavor = "multi_thread")]
 async fn bad_windows_are_invalid_requests_naming_the_field() {
     let Some(golden) = golden() else { return };
-    let fx = build(&golden, &scratch("windows"));
+    let root = scratch("windows");
+    let fx = build(&golden, &root);
     let front = front(&fx, offline_session().await);
     let calls = trace_calls(&golden);
     let layout = front.layout().clone();
@@ -198,7 +196,8 @@ async fn bad_windows_are_invalid_requests_naming_the_field() {
 #[tokio::test(flavor = "multi_thread")]
 async fn without_a_router_a_valid_window_is_unavailable_promptly() {
     let Some(golden) = golden() else { return };
-    let fx = build(&golden, &scratch("no-router"));
+    let root = scratch("no-router");
+    let fx = build(&golden, &root);
     let front = front(&fx, offline_session().await);
     let calls = trace_calls(&golden);
     let w = window(&front.layout().clone(), &calls[0], &calls[1]);
