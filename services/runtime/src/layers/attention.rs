@@ -57,8 +57,9 @@ pub enum Products {
     /// split into a bf16 head and a bf16 remainder, three bf16 products in one reduction with
     /// f32 accumulation, about 16 of f32's 24 significand bits. Each head's keys and values are
     /// packed once per layer. Against faer on one layer's attention (`cargo run --release -p
-    /// vla-runtime --example attention_bench`): 1.3–1.6× as fast on the ViT's, 1.1–1.3× on the
-    /// LLM's. Runs as [`Products::F32`] where AMX is missing.
+    /// vla-runtime --example attention_bench`): 1.37× as fast on the ViT's, 1.1× on the LLM's,
+    /// where the causal mask cuts the keys into 64-key chunks. Runs as [`Products::F32`] where
+    /// AMX is missing.
     SplitBf16,
 }
 
