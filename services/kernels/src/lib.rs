@@ -63,6 +63,36 @@
 
 #![deny(missing_docs)]
 
+/// `Ok($body)` with `$k` naming the kernel type of the [`KernelKind`] `$kind`, or
+/// [`KernelError::Unavailable`] for a kind this architecture does not build. Callers check that
+/// the kind can run here first: the body may then call its target-feature code.
+macro_rules! on_kernel {
+    ($kind:expr, $k:ident => $body:expr) => {
+        match $kind {
+            $crate::KernelKind::Portable => {
+                type $k = $crate::portable::Portable;
+                Ok($body)
+            }
+            #[cfg(target_arch = "x86_64")]
+            $crate::KernelKind::Avx512Bf16 => {
+                type $k = $crate::avx512::Avx512Bf16;
+                Ok($body)
+            }
+            #[cfg(target_arch = "x86_64")]
+            $crate::KernelKind::Amx => {
+                type $k = $crate::amx::Amx;
+                Ok($body)
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            other => Err($crate::KernelError::Unavailable {
+                kind: other,
+                reason: "not built for this architecture".into(),
+            }),
+        }
+    };
+}
+pub(crate) use on_kernel;
+
 #[cfg(target_arch = "x86_64")]
 mod amx;
 #[cfg(target_arch = "x86_64")]
@@ -240,26 +270,7 @@ pub fn matmul_bf16(
     if m == 0 {
         return Ok(());
     }
-    match w.kind() {
-        // SAFETY: the portable kernel needs no CPU feature; lengths were checked against m, n, k.
-        KernelKind::Portable => unsafe {
-            driver::run::<portable::Portable>(a, m, w, out, accumulate)
-        },
-        // SAFETY: AVX-512 BF16 detection passed just above (`kernel_available`); lengths checked.
-        #[cfg(target_arch = "x86_64")]
-        KernelKind::Avx512Bf16 => unsafe {
-            driver::run::<avx512::Avx512Bf16>(a, m, w, out, accumulate)
-        },
-        // SAFETY: AMX detection (CPU flags, XCR0, Linux permission) passed just above; lengths checked.
-        #[cfg(target_arch = "x86_64")]
-        KernelKind::Amx => unsafe { driver::run::<amx::Amx>(a, m, w, out, accumulate) },
-        #[cfg(not(target_arch = "x86_64"))]
-        other => {
-            return Err(KernelError::Unavailable {
-                kind: other,
-                reason: "not built for this architecture".into(),
-            })
-        }
-    }
-    Ok(())
+    // SAFETY: `kernel_available` passed just above for this kind (for AMX that includes the Linux
+    // tile permission); lengths were checked against m, n, k.
+    on_kernel!(w.kind(), K => unsafe { driver::run::<K>(a, m, w, out, accumulate) })
 }

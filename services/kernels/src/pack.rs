@@ -82,6 +82,15 @@ impl<'a> Rows<'a> {
             exact: true,
         }
     }
+
+    /// Rows `stride` apart in a wider matrix (`data` may go on past the last row).
+    pub(crate) fn view(data: &'a [f32], stride: usize) -> Self {
+        Rows {
+            data,
+            stride,
+            exact: false,
+        }
+    }
 }
 
 impl Source<'_> {

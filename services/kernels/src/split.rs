@@ -44,12 +44,7 @@ impl SplitWeight {
         k: usize,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        let rows = Rows {
-            data: w,
-            stride: row_stride,
-            exact: false,
-        };
-        Self::pack(Source::F32(rows), n, k, kind)
+        Self::pack(Source::F32(Rows::view(w, row_stride)), n, k, kind)
     }
 
     /// Like [`SplitWeight::from_rows`] for a weight given transposed: input `i`'s `n` outputs at
@@ -62,12 +57,7 @@ impl SplitWeight {
         k: usize,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        let rows = Rows {
-            data: wt,
-            stride: row_stride,
-            exact: false,
-        };
-        Self::pack(Source::F32KMajor(rows), n, k, kind)
+        Self::pack(Source::F32KMajor(Rows::view(wt, row_stride)), n, k, kind)
     }
 
     fn pack(source: Source, n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
@@ -113,33 +103,8 @@ pub fn matmul_split_on_this_thread(
         return Ok(());
     }
     let split = w.split;
-    match packed.kind() {
-        // SAFETY: the portable kernel needs no CPU feature; lengths were checked against m, n, k.
-        KernelKind::Portable => unsafe {
-            crate::driver::run_split::<crate::portable::Portable>(
-                a, m, split, packed, out, accumulate,
-            )
-        },
-        // SAFETY: AVX-512 BF16 detection passed just above; lengths checked.
-        #[cfg(target_arch = "x86_64")]
-        KernelKind::Avx512Bf16 => unsafe {
-            crate::driver::run_split::<crate::avx512::Avx512Bf16>(
-                a, m, split, packed, out, accumulate,
-            )
-        },
-        // SAFETY: AMX detection (CPU flags, XCR0, Linux permission) passed just above; lengths
-        // checked.
-        #[cfg(target_arch = "x86_64")]
-        KernelKind::Amx => unsafe {
-            crate::driver::run_split::<crate::amx::Amx>(a, m, split, packed, out, accumulate)
-        },
-        #[cfg(not(target_arch = "x86_64"))]
-        other => {
-            return Err(KernelError::Unavailable {
-                kind: other,
-                reason: "not built for this architecture".into(),
-            })
-        }
-    }
-    Ok(())
+    // SAFETY: `kernel_available` passed just above for this kind; lengths were checked.
+    crate::on_kernel!(packed.kind(), K => unsafe {
+        crate::driver::run_split::<K>(a, m, split, packed, out, accumulate)
+    })
 }
