@@ -5,7 +5,7 @@
 //! products reuse one activation panel instead of faulting in fresh pages on each call. Nothing here knows
 //! about layouts; the kernels decide what the bytes mean.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 
 /// One cache line; the unit the buffers are allocated in.
 #[repr(C, align(64))]
@@ -87,6 +87,46 @@ thread_local! {
     static ACCUM: Cell<AlignedBuf> = Cell::new(AlignedBuf::default());
 }
 
+thread_local! {
+    /// Buffers of split weights dropped on this thread, for the next ones: attention packs two
+    /// per head and layer (~50–100 KiB each), and allocating and zero-filling them afresh took
+    /// 2–3% of a bf16 pass.
+    static SPARES: RefCell<Vec<AlignedBuf>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Most spare buffers a thread keeps (a causal head holds up to two per 64 keys at once).
+const SPARES_KEPT: usize = 32;
+
+/// A buffer of at least `bytes` bytes: one of this thread's spares when one is large enough,
+/// else a new one. All zero when `zeroed`; otherwise the contents are unspecified and the caller
+/// overwrites every byte it reads.
+pub(crate) fn take_spare(bytes: usize, zeroed: bool) -> AlignedBuf {
+    let spare = SPARES.with(|spares| {
+        let mut spares = spares.borrow_mut();
+        let at = spares.iter().position(|b| b.bytes() >= bytes)?;
+        Some(spares.swap_remove(at))
+    });
+    match spare {
+        Some(mut buf) => {
+            if zeroed {
+                buf.as_u16_mut().fill(0);
+            }
+            buf
+        }
+        None => AlignedBuf::zeroed(bytes),
+    }
+}
+
+/// Keeps `buf` among this thread's spares (unless it already keeps [`SPARES_KEPT`]).
+pub(crate) fn give_spare(buf: AlignedBuf) {
+    SPARES.with(|spares| {
+        let mut spares = spares.borrow_mut();
+        if spares.len() < SPARES_KEPT {
+            spares.push(buf);
+        }
+    });
+}
+
 /// Which per-thread buffer to borrow.
 #[derive(Clone, Copy)]
 pub(crate) enum Slot {
@@ -120,4 +160,24 @@ pub(crate) fn give_back(slot: Slot, buf: AlignedBuf) {
             buf
         });
     });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spares_come_back_large_enough_and_zeroed_when_asked() {
+        let mut used = AlignedBuf::zeroed(4096);
+        used.as_u16_mut().fill(0xABCD);
+        give_spare(used);
+        // Too large for the spare: a new buffer.
+        assert!(take_spare(8192, false).bytes() >= 8192);
+        let again = take_spare(1000, true);
+        assert_eq!(again.bytes(), 4096, "the spare is reused");
+        assert!(again.as_u16().iter().all(|&x| x == 0));
+        give_spare(again);
+        let stale = take_spare(64, false);
+        assert!(stale.bytes() >= 64);
+    }
 }

@@ -16,7 +16,7 @@
 //! stream over `k`. All three kernels read this same layout, so a `PackedWeight` can be re-tagged for
 //! another kernel without repacking ([`PackedWeight::with_kind`]).
 
-use crate::buffer::AlignedBuf;
+use crate::buffer::{take_spare, AlignedBuf};
 use crate::{kernel_available, KernelError, KernelKind};
 use rayon::prelude::*;
 
@@ -515,10 +515,16 @@ impl PackedWeight {
             .checked_mul(2)
             .filter(|b| *b <= isize::MAX as usize)
             .ok_or_else(too_big)?;
-        let mut data = AlignedBuf::zeroed(bytes);
+        let packer = Packer::detect();
+        // Split weights are short-lived (attention packs them per head and layer): their
+        // buffers come from and go back to this thread's spares. The vector packer writes every
+        // element; the scalar one leaves the padding as it finds it.
+        let mut data = match split {
+            Some(_) => take_spare(bytes, matches!(packer, Packer::Scalar)),
+            None => AlignedBuf::zeroed(bytes),
+        };
         let shape = Shape { n, k, k_pad, split };
         debug_assert_eq!(shape.source_k(), source_k);
-        let packer = Packer::detect();
         let strips_data = data.as_u16_mut()[..total].chunks_exact_mut(strip_len);
         // Packing a whole model runs over every strip in parallel; a small operand packed
         // inside a product (attention's keys and values) stays on its thread.
@@ -603,6 +609,11 @@ impl PackedWeight {
     /// The packed data as bf16 bit patterns.
     pub(crate) fn data(&self) -> &[u16] {
         self.data.as_u16()
+    }
+
+    /// Moves the buffer out, leaving an empty one (for [`crate::SplitWeight`]'s drop).
+    pub(crate) fn take_buffer(&mut self) -> AlignedBuf {
+        std::mem::take(&mut self.data)
     }
 }
 

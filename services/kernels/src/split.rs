@@ -31,6 +31,12 @@ impl std::fmt::Debug for SplitWeight {
     }
 }
 
+impl Drop for SplitWeight {
+    fn drop(&mut self) {
+        crate::buffer::give_spare(self.packed.take_buffer());
+    }
+}
+
 impl SplitWeight {
     /// Packs the weight whose output `j` has its `k` inputs at `w[j·row_stride ..][..k]` (a
     /// row-major `[n × k]` matrix when `row_stride == k`, or columns of a wider one), for the
