@@ -240,6 +240,9 @@ mod x86 {
     use super::{Shape, Source, KTILE, STRIP};
     use std::arch::x86_64::*;
 
+    /// Elements in one 16 × 32 tile of a strip.
+    const TILE: usize = 16 * KTILE;
+
     /// Lanes selected by the low `count` bits (count ≤ 16).
     fn mask16(count: usize) -> __mmask16 {
         ((1u32 << count.min(16)) - 1) as __mmask16
@@ -374,19 +377,12 @@ mod x86 {
     #[target_feature(enable = "avx512f,avx512bw")]
     pub(super) unsafe fn strip(source: Source, shape: Shape, s: usize, strip: &mut [u16]) {
         let cols = STRIP.min(shape.n - s * STRIP);
-        let out = strip.as_mut_ptr().cast::<__m512i>();
         let seg_tiles = shape.split.map_or(0, |split| split.seg / KTILE);
         for t in 0..shape.k_pad / KTILE {
             if (seg_tiles..2 * seg_tiles).contains(&t) {
                 // The second part of a split weight repeats the first.
-                // SAFETY: tiles t − seg_tiles and t are distinct 1 KiB runs inside the strip.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        out.add((t - seg_tiles) * 16),
-                        out.add(t * 16),
-                        16,
-                    )
-                };
+                let first = (t - seg_tiles) * TILE;
+                strip.copy_within(first..first + TILE, t * TILE);
                 continue;
             }
             let (i0, low_part) = tile_source(shape, t);
@@ -416,9 +412,11 @@ mod x86 {
                     transpose16(&mut rows);
                 }
             }
+            let tile = &mut strip[t * TILE..(t + 1) * TILE];
             for (p, row) in rows.iter().enumerate() {
-                // SAFETY: tile t's pair rows t·16 + p are 64-byte rows inside the strip.
-                unsafe { _mm512_storeu_si512(out.add(t * 16 + p), *row) };
+                // SAFETY: pair row p of the tile is 32 elements (64 bytes) inside it; the store
+                // needs no alignment.
+                unsafe { _mm512_storeu_si512(tile.as_mut_ptr().add(p * 32).cast(), *row) };
             }
         }
     }
