@@ -306,7 +306,7 @@ mod tests {
         let req = request();
         let img = WireTensor::from_u8(image_tensor_name("cam", -1), vec![1, 1, 3], vec![1, 2, 3])
             .unwrap();
-        let frame = encode(&req, &[img.clone()]).unwrap();
+        let frame = encode(&req, std::slice::from_ref(&img)).unwrap();
         let (back, tensors): (ActRequest, _) = decode(&frame, &Limits::default()).unwrap();
         assert_eq!(back, req);
         assert_eq!(
