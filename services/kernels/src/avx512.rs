@@ -117,28 +117,37 @@ pub(crate) unsafe fn convert_chunks(
     chunk_stride: usize,
 ) {
     for c in 0..chunks {
-        let base = c * KTILE;
-        // SAFETY: full chunks read 32 floats inside `src[..k]`; the tail uses masked loads, which do not
-        // access masked-off elements. The store writes 64 bytes inside chunk `c` of `dst`.
+        // SAFETY: `load_chunk` reads inside `src[..k]`; the store writes 64 bytes inside chunk `c`
+        // of `dst`.
         unsafe {
-            let (lo, hi) = if base + KTILE <= k {
-                (
-                    _mm512_loadu_ps(src.add(base)),
-                    _mm512_loadu_ps(src.add(base + 16)),
-                )
-            } else {
-                let rem = k.saturating_sub(base);
-                let mask =
-                    |count: usize| -> __mmask16 { ((1u32 << count.min(16)) - 1) as __mmask16 };
-                let lo = _mm512_maskz_loadu_ps(mask(rem), src.add(base.min(k)));
-                let hi = _mm512_maskz_loadu_ps(
-                    mask(rem.saturating_sub(16)),
-                    src.add((base + 16).min(k)),
-                );
-                (lo, hi)
-            };
+            let (lo, hi) = load_chunk(src, k, c * KTILE);
             let packed: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
             _mm512_storeu_si512(dst.add(c * chunk_stride).cast(), packed);
+        }
+    }
+}
+
+/// The 32 floats of `src` from `base` on as two halves, zero past `k`: full chunks with plain
+/// loads, the tail with masked ones, which do not access masked-off elements.
+///
+/// # Safety
+/// `src` readable for `k` floats; AVX-512F available.
+#[target_feature(enable = "avx512f")]
+unsafe fn load_chunk(src: *const f32, k: usize, base: usize) -> (__m512, __m512) {
+    // SAFETY: every load lies inside `src[..k]` (see above).
+    unsafe {
+        if base + KTILE <= k {
+            (
+                _mm512_loadu_ps(src.add(base)),
+                _mm512_loadu_ps(src.add(base + 16)),
+            )
+        } else {
+            let rem = k.saturating_sub(base);
+            let mask = |count: usize| -> __mmask16 { ((1u32 << count.min(16)) - 1) as __mmask16 };
+            let lo = _mm512_maskz_loadu_ps(mask(rem), src.add(base.min(k)));
+            let hi =
+                _mm512_maskz_loadu_ps(mask(rem.saturating_sub(16)), src.add((base + 16).min(k)));
+            (lo, hi)
         }
     }
 }
@@ -160,15 +169,10 @@ pub(crate) unsafe fn convert_split_chunks(
     let widen =
         |half: __m256i| _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)));
     for c in 0..seg_chunks {
-        let base = c * KTILE;
-        let rem = k.saturating_sub(base);
-        let mask = |count: usize| -> __mmask16 { ((1u32 << count.min(16)) - 1) as __mmask16 };
-        // SAFETY: masked loads read only the `rem` floats of `src[base..k]`; the three stores
-        // write 64 bytes inside chunks c, seg_chunks + c and 2·seg_chunks + c of `dst`.
+        // SAFETY: `load_chunk` reads inside `src[..k]`; the three stores write 64 bytes inside
+        // chunks c, seg_chunks + c and 2·seg_chunks + c of `dst`.
         unsafe {
-            let lo = _mm512_maskz_loadu_ps(mask(rem), src.add(base.min(k)));
-            let hi =
-                _mm512_maskz_loadu_ps(mask(rem.saturating_sub(16)), src.add((base + 16).min(k)));
+            let (lo, hi) = load_chunk(src, k, c * KTILE);
             let head: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
             let rest_lo = _mm512_sub_ps(lo, widen(_mm512_castsi512_si256(head)));
             let rest_hi = _mm512_sub_ps(hi, widen(_mm512_extracti64x4_epi64::<1>(head)));
