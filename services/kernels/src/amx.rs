@@ -15,11 +15,10 @@
 //!   read contiguous 64-byte lines with no cache-set conflicts, whatever `k` is.
 //! - **Accumulators**: C tiles are loaded and stored where every tile row is a whole, 64-byte aligned
 //!   line: on the development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns
-//!   instead of ~2.5 ns. When `out` guarantees that (64-byte aligned, whole row tiles, `n` a multiple
-//!   of 16 and at least [`DIRECT_MIN_N`]), C lives in `out` itself; otherwise in a per-thread block of
-//!   tiles (row tile `i`, strip `j` at `(i·strips + j)·1 KiB`) for one column block (copied in first
-//!   when accumulating), whose last k block stores the finished tiles straight into an aligned `out`
-//!   where they are whole and leaves only partial row tiles to be copied out. Edges need no special
+//!   instead of ~2.5 ns. C lives in a per-thread block of tiles (row tile `i`, strip `j` at
+//!   `(i·strips + j)·1 KiB`) for one column block (copied in first when accumulating), whose last k
+//!   block stores the finished tiles straight into an aligned `out` where they are whole and leaves
+//!   only partial row tiles to be copied out. Edges need no special
 //!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
 //!   clips to `m × n`.
 //! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the whole depth for a single row pair,
@@ -40,8 +39,6 @@ use crate::pack::{PackedWeight, Split, KTILE, STRIP};
 use std::arch::asm;
 use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T1};
 
-/// Narrowest output whose C tiles are kept in `out` itself (see [`compute_block`]).
-const DIRECT_MIN_N: usize = 2048;
 /// k-tiles (32 deep) per cache block.
 const KC_TILES: usize = 8;
 /// Strips per column block.
@@ -253,17 +250,15 @@ unsafe fn compute_block(
     // strips is one contiguous run) instead of jumping to another strip every 8 KiB, and C is
     // loaded and stored once instead of once per k block.
     let kc_tiles = if row_tiles <= 2 { k_tiles } else { KC_TILES };
-    // C tiles live in `out` itself when its tiles are whole, aligned cache lines (rows a
-    // multiple of 16, n of 16, `out` 64-byte aligned: the runtime's scratch buffers are) and
-    // wide: the copies through the accumulator were 8% of a batch-16 flow-head pass. At n = 1024
-    // the 16 rows of a tile, 4 KiB apart, fall into one L1 set and the accumulator stays faster.
+    // C lives in the per-thread accumulator, whose tiles are contiguous 1 KiB runs, and the last
+    // k block stores each finished tile straight into `out` where its rows are whole, aligned
+    // lines (n a multiple of 16, `out` 64-byte aligned: the runtime's scratch buffers are);
+    // only partial row tiles are copied out. Keeping C in `out` itself for every k block was
+    // ~10% slower at the LLM's depths (k = 2048 and 5632, one core, `gemm_bench`): its rows
+    // are n·4 bytes apart, a multiple of 4 KiB for every wide layer, so each C tile's 16 rows
+    // fall into one L1 set and every reload of C misses.
     let n = w.n();
     let whole_lines = n.is_multiple_of(STRIP) && (out as usize).is_multiple_of(64);
-    let direct = rows.is_multiple_of(16) && whole_lines && n >= DIRECT_MIN_N;
-    // Otherwise the last k block still stores its C tiles straight into `out` for every row pair
-    // whose tiles are whole (the store is once per tile, so the set conflicts above do not
-    // matter), and only the remaining rows are copied out of the accumulator: the copy-out was
-    // 15% of a 240 × 1024 × 1024 product.
     let final_in_out_tiles = match (whole_lines, rows.is_multiple_of(16)) {
         (false, _) => 0,
         (true, true) => row_tiles,
@@ -273,12 +268,8 @@ unsafe fn compute_block(
     let prefetching = row_pairs >= PREFETCH_MIN_ROW_PAIRS;
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
-        let block = if direct {
-            CTiles::in_out(out, n, nb)
-        } else {
-            CTiles::accumulator(acc, ne - nb)
-        };
-        if accumulate && !direct {
+        let block = CTiles::accumulator(acc, ne - nb);
+        if accumulate {
             // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
             unsafe { block.load_from(out, n, rows, nb) };
         }
@@ -349,9 +340,9 @@ unsafe fn compute_block(
                         load,
                     };
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
-                    // flags enable, and so do the C and store tiles (in `out`: whole tiles inside its
-                    // rows, below `16 · final_in_out_tiles` for stores, and inside this call's strips;
-                    // in the accumulator: 1 KiB each, 64-byte aligned). The prefetch runs are
+                    // flags enable, and so do the C tiles (in the accumulator: 1 KiB each, 64-byte
+                    // aligned) and the store tiles (the same, or in `out`: whole tiles of rows below
+                    // `16 · final_in_out_tiles`, inside this call's strips). The prefetch runs are
                     // k-tiles of strips below `s1`, inside the packed weight.
                     unsafe {
                         match (two_rows, two_cols) {
@@ -364,10 +355,8 @@ unsafe fn compute_block(
                 }
             }
         }
-        if !direct {
-            // SAFETY: as for `load_from`; rows below `16 · final_in_out_tiles` are already in `out`.
-            unsafe { block.store_to(out, n, 16 * final_in_out_tiles, rows, nb) };
-        }
+        // SAFETY: as for `load_from`; rows below `16 · final_in_out_tiles` are already in `out`.
+        unsafe { block.store_to(out, n, 16 * final_in_out_tiles, rows, nb) };
     }
     // SAFETY: releases the tile state configured above; no tile is used after this.
     unsafe { asm!("tilerelease", options(nostack, preserves_flags, nomem)) };
