@@ -1,14 +1,15 @@
 //! What streaming the weights from memory costs a bf16 product loop, against the same loop with
 //! weights that stay in the last-level cache.
 //!
-//! Run: `cargo run --release -p vla-kernels --example cold_weights [-- --m 120 --threads 1]`
+//! Run: `cargo run --release -p vla-kernels --example cold_weights [-- --m 120 --threads 1 --stack flow]`
 //!
-//! Times Foundry-VLA-1.7B's flow-head layer — its four products (`in_proj` 1024→3072, `out_proj`
-//! 1024→1024, `w12` 1024→5632, `w3` 2816→1024) at `m` rows — 24 times per round, once over 24
-//! distinct layers (614 MB of bf16 weights, as the head's sampler step reads them) and once over
-//! one layer repeated (26 MB, cache-resident after the first round), on the best kernel, in the
+//! Times one Foundry-VLA-1.7B layer's four products at `m` rows — the flow head's (`--stack
+//! flow`: `in_proj` 1024→3072, `out_proj` 1024→1024, `w12` 1024→5632, `w3` 2816→1024) or the
+//! LLM's (`--stack llm`: qkv 2048→6144, out 2048→2048, `w12` 2048→11264, `w3` 5632→2048) — 24
+//! times per round, once over 24 distinct layers (614 MB or 2.5 GB of bf16 weights, as a pass
+//! reads them) and once over one layer repeated (26 MB or 103 MB), on the best kernel, in the
 //! same process. Prints each loop's time per round, its rate, and the ratio of the two: the
-//! share of a sampler step's product time that is the weight stream.
+//! share of a pass's product time that is the weight stream.
 
 mod common;
 
@@ -16,17 +17,21 @@ use std::time::Instant;
 use vla_kernels::{best_kernel, detection_report, matmul_bf16, PackedWeight};
 
 /// The flow head's Linear shapes, as (k = in features, n = out features).
-const SHAPES: [(usize, usize); 4] = [(1024, 3072), (1024, 1024), (1024, 5632), (2816, 1024)];
+const FLOW_SHAPES: [(usize, usize); 4] = [(1024, 3072), (1024, 1024), (1024, 5632), (2816, 1024)];
+/// The LLM's.
+const LLM_SHAPES: [(usize, usize); 4] = [(2048, 6144), (2048, 2048), (2048, 11264), (5632, 2048)];
 /// Layers of the head.
 const LAYERS: usize = 24;
 /// Timed rounds per loop; the fastest is reported.
 const ROUNDS: usize = 5;
 
 fn main() {
-    let (m, threads) = match parse_args() {
+    let (m, threads, shapes) = match parse_args() {
         Ok(v) => v,
         Err(msg) => {
-            eprintln!("cold_weights: {msg}\nusage: cold_weights [--m ROWS] [--threads N]");
+            eprintln!(
+                "cold_weights: {msg}\nusage: cold_weights [--m ROWS] [--threads N] [--stack flow|llm]"
+            );
             std::process::exit(2);
         }
     };
@@ -42,7 +47,7 @@ fn main() {
     let mut random = common::uniform_values(0x2545_F491_4F6C_DD1D);
     let layers: Vec<Vec<PackedWeight>> = (0..LAYERS)
         .map(|_| {
-            SHAPES
+            shapes
                 .iter()
                 .map(|&(k, n)| PackedWeight::from_f32(&random(n * k), n, k, kind))
                 .collect::<Result<_, _>>()
@@ -52,11 +57,11 @@ fn main() {
             eprintln!("cold_weights: packing failed: {e}");
             std::process::exit(1);
         });
-    let inputs: Vec<Vec<f32>> = SHAPES.iter().map(|&(k, _)| random(m * k)).collect();
+    let inputs: Vec<Vec<f32>> = shapes.iter().map(|&(k, _)| random(m * k)).collect();
     // Outputs on a cache line, as the runtime's activation buffers are.
-    let mut buffers: Vec<Vec<f32>> = SHAPES.iter().map(|&(_, n)| vec![0.0; m * n + 16]).collect();
+    let mut buffers: Vec<Vec<f32>> = shapes.iter().map(|&(_, n)| vec![0.0; m * n + 16]).collect();
     let flops = LAYERS as f64
-        * SHAPES
+        * shapes
             .iter()
             .map(|&(k, n)| 2.0 * (m * k * n) as f64)
             .sum::<f64>();
@@ -105,11 +110,19 @@ fn main() {
     );
 }
 
-fn parse_args() -> Result<(usize, usize), String> {
-    let (mut m, mut threads) = (120, rayon::current_num_threads());
+fn parse_args() -> Result<(usize, usize, [(usize, usize); 4]), String> {
+    let (mut m, mut threads, mut shapes) = (120, rayon::current_num_threads(), FLOW_SHAPES);
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
         let value = args.next().ok_or_else(|| format!("{flag} needs a value"))?;
+        if flag == "--stack" {
+            shapes = match value.as_str() {
+                "flow" => FLOW_SHAPES,
+                "llm" => LLM_SHAPES,
+                other => return Err(format!("--stack takes flow or llm, got {other:?}")),
+            };
+            continue;
+        }
         let number = value
             .parse::<usize>()
             .ok()
@@ -121,5 +134,5 @@ fn parse_args() -> Result<(usize, usize), String> {
             other => return Err(format!("unknown flag {other}")),
         }
     }
-    Ok((m, threads))
+    Ok((m, threads, shapes))
 }

@@ -198,11 +198,12 @@ unsafe fn blocks_serial<K: Kernel>(
     convert: impl Fn(&[f32], usize, *mut u8),
 ) {
     let n = w.n();
-    let mut panel = take(Slot::Panel, K::panel_bytes(K::MC.min(m), w.k_pad()));
-    for (out, a) in out.chunks_mut(K::MC * n).zip(a.chunks(K::MC * a_k)) {
+    let block_rows = even_blocks(m, K::MC);
+    let mut panel = take(Slot::Panel, K::panel_bytes(block_rows, w.k_pad()));
+    for (out, a) in out.chunks_mut(block_rows * n).zip(a.chunks(block_rows * a_k)) {
         let rows = a.len() / a_k;
         convert(a, rows, panel.as_mut_ptr());
-        // SAFETY: the panel holds panel_bytes(MC ≥ rows) bytes from the aligned cache, converted
+        // SAFETY: the panel holds panel_bytes(block_rows ≥ rows) bytes from the aligned cache, converted
         // above; this thread owns every strip of this block of `out`.
         unsafe {
             K::compute(
@@ -217,6 +218,15 @@ unsafe fn blocks_serial<K: Kernel>(
         };
     }
     give_back(Slot::Panel, panel);
+}
+
+/// Rows per block when `m` rows are cut into as few blocks of at most `mc` rows as possible,
+/// all about the same size (whole row pairs, 32 rows, but the last): 560 rows in blocks of at
+/// most 512 are two of 288 and 272, not 512 and a 48-row block that reuses each weight tile
+/// only three times.
+fn even_blocks(m: usize, mc: usize) -> usize {
+    let blocks = m.div_ceil(mc).max(1);
+    m.div_ceil(blocks).next_multiple_of(32).min(mc)
 }
 
 /// One row block: panel converted once (in parallel when large), strips split across threads.
