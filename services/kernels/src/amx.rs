@@ -16,9 +16,9 @@
 //! - **Accumulators**: C tiles are loaded and stored where every tile row is a whole, 64-byte aligned
 //!   line: on the development machine a `TILELOADD` whose rows straddle cache lines took ~16 ns
 //!   instead of ~2.5 ns. C lives in a per-thread block of tiles (row tile `i`, strip `j` at
-//!   `(i·strips + j)·1 KiB`) for one column block (copied in first when accumulating), whose last k
-//!   block stores the finished tiles straight into an aligned `out` where they are whole and leaves
-//!   only partial row tiles to be copied out. Edges need no special
+//!   `(i·strips + j)·1 KiB`) for one column block. Where `out` is aligned and a tile of it whole,
+//!   the first k block of an accumulating product loads that tile straight from `out` and the last
+//!   stores it straight back; only partial row tiles are copied in and out. Edges need no special
 //!   case: W is zero-padded to 16 columns and 32 `k`, pad rows of the panel are zero, and the copy-out
 //!   clips to `m × n`.
 //! - **Cache blocking**: `k` in blocks of [`KC_TILES`] tiles (the whole depth for a single row pair,
@@ -269,11 +269,13 @@ unsafe fn compute_block(
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         let block = CTiles::accumulator(acc, ne - nb);
-        if accumulate {
-            // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
-            unsafe { block.load_from(out, n, rows, nb) };
-        }
         let in_out = CTiles::in_out(out, n, nb);
+        if accumulate {
+            // Whole tiles of `out` are loaded into the C tiles straight from it (below); only
+            // the rows past them are copied into the accumulator first.
+            // SAFETY: rows < rows and the columns of strips nb..ne (clipped to n) belong to this call.
+            unsafe { block.load_from(out, n, 16 * final_in_out_tiles, rows, nb) };
+        }
         for kb in (0..k_tiles).step_by(kc_tiles) {
             let kcount = kc_tiles.min(k_tiles - kb);
             let load = accumulate || kb > 0;
@@ -294,7 +296,13 @@ unsafe fn compute_block(
                     (pair + 1) * next_kcount / row_pairs,
                 );
                 let two_rows = ti + 1 < row_tiles;
-                let target = if last_k_block && ti < final_in_out_tiles {
+                let whole = ti < final_in_out_tiles;
+                let source = if accumulate && kb == 0 && whole {
+                    &in_out
+                } else {
+                    &block
+                };
+                let target = if last_k_block && whole {
                     &in_out
                 } else {
                     &block
@@ -323,12 +331,12 @@ unsafe fn compute_block(
                         b0,
                         b1: b0.wrapping_add(k_tiles * TILE_ELEMS),
                         c: [
-                            block.tile(ti, sj - nb),
-                            block.tile(ti, sj + 1 - nb),
-                            block.tile(ti + 1, sj - nb),
-                            block.tile(ti + 1, sj + 1 - nb),
+                            source.tile(ti, sj - nb),
+                            source.tile(ti, sj + 1 - nb),
+                            source.tile(ti + 1, sj - nb),
+                            source.tile(ti + 1, sj + 1 - nb),
                         ],
-                        c_stride: block.stride,
+                        c_stride: source.stride,
                         store: [
                             target.tile(ti, sj - nb),
                             target.tile(ti, sj + 1 - nb),
@@ -340,8 +348,8 @@ unsafe fn compute_block(
                         load,
                     };
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
-                    // flags enable, and so do the C tiles (in the accumulator: 1 KiB each, 64-byte
-                    // aligned) and the store tiles (the same, or in `out`: whole tiles of rows below
+                    // flags enable, and so do the C and store tiles (in the accumulator: 1 KiB each,
+                    // 64-byte aligned; or in `out`: whole tiles of rows below
                     // `16 · final_in_out_tiles`, inside this call's strips). The prefetch runs are
                     // k-tiles of strips below `s1`, inside the packed weight.
                     unsafe {
@@ -405,8 +413,8 @@ impl CTiles {
             .wrapping_add(i * self.tile_row + j * self.tile_col)
     }
 
-    /// Copies the valid part of `out` (rows `..rows`, strips `s0..s0+strips`) into the tiles of an
-    /// accumulator.
+    /// Copies the valid part of `out` (rows `from_row..rows`, strips `s0..s0+strips`) into the
+    /// tiles of an accumulator.
     ///
     /// # Safety
     /// `out` valid for `rows` rows of `n` floats; the accumulator holds `row_tiles × strips` tiles.
@@ -414,8 +422,8 @@ impl CTiles {
     /// then compile to one ZMM load and store each instead of four SSE pairs, which showed as a
     /// tenth of a bf16 replan's kernel time.
     #[target_feature(enable = "avx512f")]
-    unsafe fn load_from(&self, out: *const f32, n: usize, rows: usize, s0: usize) {
-        for r in 0..rows {
+    unsafe fn load_from(&self, out: *const f32, n: usize, from_row: usize, rows: usize, s0: usize) {
+        for r in from_row..rows {
             for j in 0..self.strips {
                 let col0 = (s0 + j) * STRIP;
                 let (src, dst) = (

@@ -155,44 +155,54 @@ unsafe fn rows_serial<K: Kernel>(
     let (k, k_pad) = (w.k(), w.k_pad());
     // SAFETY: forwarded contract; `convert` gets whole row blocks of `a` and a panel sized for them.
     unsafe {
-        blocks_serial::<K>(a, m, k, w, out, accumulate, |a, rows, panel| {
+        blocks_serial::<K>(a, m, k, w, w.strips(), out, accumulate, |a, rows, panel| {
             K::convert(a, k, k_pad, rows, 0, rows, panel)
         })
     }
 }
 
 /// [`run`] for a split product (`a` is `[m × split.k]`, `w` packed with [`Split`] parts), on this
-/// thread.
+/// thread, over the first `strips` strips of `w` (the columns past them are left untouched).
 ///
 /// # Safety
-/// As [`run`].
+/// As [`run`], with `0 < strips <= w.strips()`.
 pub(crate) unsafe fn run_split<K: Kernel>(
     a: &[f32],
     m: usize,
     split: Split,
     w: &PackedWeight,
+    strips: usize,
     out: &mut [f32],
     accumulate: bool,
 ) {
     // SAFETY: forwarded contract; the panel of `w.k_pad() = 3 · split.seg` holds the three parts.
     unsafe {
-        blocks_serial::<K>(a, m, split.k, w, out, accumulate, |a, rows, panel| {
-            K::convert_split(a, split, rows, 0, rows, panel)
-        })
+        blocks_serial::<K>(
+            a,
+            m,
+            split.k,
+            w,
+            strips,
+            out,
+            accumulate,
+            |a, rows, panel| K::convert_split(a, split, rows, 0, rows, panel),
+        )
     }
 }
 
 /// Row blocks of `a` (row length `a_k`) in turn: each converted by `convert(block, rows, panel)`
-/// into a panel for `w`, then multiplied over all strips.
+/// into a panel for `w`, then multiplied over strips `0..strips`.
 ///
 /// # Safety
-/// As [`run`]; `convert` must fill the panel as [`Kernel::convert`] does, and the caller owns
-/// `out` exclusively.
+/// As [`run`]; `convert` must fill the panel as [`Kernel::convert`] does, the caller owns
+/// `out` exclusively, and `0 < strips <= w.strips()`.
+#[allow(clippy::too_many_arguments)]
 unsafe fn blocks_serial<K: Kernel>(
     a: &[f32],
     m: usize,
     a_k: usize,
     w: &PackedWeight,
+    strips: usize,
     out: &mut [f32],
     accumulate: bool,
     convert: impl Fn(&[f32], usize, *mut u8),
@@ -200,7 +210,10 @@ unsafe fn blocks_serial<K: Kernel>(
     let n = w.n();
     let block_rows = even_blocks(m, K::MC);
     let mut panel = take(Slot::Panel, K::panel_bytes(block_rows, w.k_pad()));
-    for (out, a) in out.chunks_mut(block_rows * n).zip(a.chunks(block_rows * a_k)) {
+    for (out, a) in out
+        .chunks_mut(block_rows * n)
+        .zip(a.chunks(block_rows * a_k))
+    {
         let rows = a.len() / a_k;
         convert(a, rows, panel.as_mut_ptr());
         // SAFETY: the panel holds panel_bytes(block_rows ≥ rows) bytes from the aligned cache, converted
@@ -212,7 +225,7 @@ unsafe fn blocks_serial<K: Kernel>(
                 rows,
                 out.as_mut_ptr(),
                 0,
-                w.strips(),
+                strips,
                 accumulate,
             )
         };

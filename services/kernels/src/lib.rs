@@ -109,7 +109,7 @@ mod split;
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};
-pub use split::{matmul_split_on_this_thread, SplitWeight};
+pub use split::{matmul_split_columns_on_this_thread, matmul_split_on_this_thread, SplitWeight};
 
 /// A bf16 GEMM implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

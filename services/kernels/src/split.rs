@@ -1,6 +1,6 @@
 //! Split-bf16 products: near-f32 accuracy from the bf16 units, for products of two activations.
 //!
-//! Owns [`SplitWeight`] and [`matmul_split_on_this_thread`]. Every f32 operand `x` is taken as
+//! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix form. Every f32 operand `x` is taken as
 //! `hi + lo` with `hi = bf16(x)` and `lo = bf16(x − hi)`, and the product as
 //! `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16 term dropped, `lo_a·lo_w`, and the rounding
 //! of the `lo` parts leave about 16 of f32's 24 significand bits, 256 times closer to the f32
@@ -10,7 +10,7 @@
 //! no extra pass. On AMX that is still several times faster than f32 FMAs; attention uses it
 //! for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
 
-use crate::pack::{PackedWeight, Rows, Source, Split};
+use crate::pack::{PackedWeight, Rows, Source, Split, STRIP};
 use crate::{check_lengths, kernel_available, KernelError, KernelKind};
 
 /// A weight `[n × k]` packed in three parts for split products.
@@ -102,6 +102,43 @@ pub fn matmul_split_on_this_thread(
     out: &mut [f32],
     accumulate: bool,
 ) -> Result<(), KernelError> {
+    split_product(a, m, w, w.packed.strips(), out, accumulate)
+}
+
+/// Like [`matmul_split_on_this_thread`] (without accumulation) for the first `columns` outputs
+/// only: `out` is `[m × n]` as there, its columns `..columns` are written (rounded up to whole
+/// strips of 16, at most `n`) and the rest are left as they were. Causal attention multiplies a
+/// block of queries by the keys it may see, a prefix of all the head's keys packed once.
+///
+/// Errors as [`matmul_split_on_this_thread`], and [`KernelError::Dimension`] for `columns` of
+/// 0 or above `n`.
+pub fn matmul_split_columns_on_this_thread(
+    a: &[f32],
+    m: usize,
+    w: &SplitWeight,
+    columns: usize,
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    if columns == 0 || columns > w.n() {
+        return Err(KernelError::Dimension {
+            name: "columns",
+            value: columns,
+            min: 1,
+            max: w.n(),
+        });
+    }
+    split_product(a, m, w, columns.div_ceil(STRIP), out, false)
+}
+
+/// The split product over strips `..strips` (`0 < strips <= w.packed.strips()`).
+fn split_product(
+    a: &[f32],
+    m: usize,
+    w: &SplitWeight,
+    strips: usize,
+    out: &mut [f32],
+    accumulate: bool,
+) -> Result<(), KernelError> {
     let packed = &w.packed;
     check_lengths(a.len(), out.len(), m, packed.n(), w.split.k)?;
     kernel_available(packed.kind())?;
@@ -109,8 +146,9 @@ pub fn matmul_split_on_this_thread(
         return Ok(());
     }
     let split = w.split;
-    // SAFETY: `kernel_available` passed just above for this kind; lengths were checked.
+    // SAFETY: `kernel_available` passed just above for this kind; lengths were checked, and
+    // `strips` is within the weight's (both callers).
     crate::on_kernel!(packed.kind(), K => unsafe {
-        crate::driver::run_split::<K>(a, m, split, packed, out, accumulate)
+        crate::driver::run_split::<K>(a, m, split, packed, strips, out, accumulate)
     })
 }

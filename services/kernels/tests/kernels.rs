@@ -7,8 +7,9 @@
 
 use half::bf16;
 use vla_kernels::{
-    available_kernels, best_kernel, detection_report, matmul_bf16, matmul_split_on_this_thread,
-    KernelError, KernelKind, PackedWeight, SplitWeight,
+    available_kernels, best_kernel, detection_report, matmul_bf16,
+    matmul_split_columns_on_this_thread, matmul_split_on_this_thread, KernelError, KernelKind,
+    PackedWeight, SplitWeight,
 };
 
 /// Small deterministic generator (SplitMix64), so failures reproduce.
@@ -178,16 +179,18 @@ fn placed(buf: &mut [f32], len: usize, skew_floats: usize) -> &mut [f32] {
 
 #[test]
 fn results_do_not_depend_on_where_the_output_lies() {
-    // Whole row tiles and wide outputs on a cache line let the AMX kernel keep C in the output
-    // itself; a skewed output goes through its accumulator. Both, and every other kernel, must
-    // give bit-identical products, with and without accumulation, over several column blocks
-    // and k blocks (k = 600 is not a multiple of the 256-deep blocks).
+    // Whole row tiles of an output on a cache line let the AMX kernel load C tiles straight
+    // from it and store them straight back; a skewed output, and the rows past the last whole
+    // row pair, go through its accumulator. Both, and every other kernel, must give
+    // bit-identical products, with and without accumulation, over several column blocks and k
+    // blocks (k = 600 is not a multiple of the 256-deep blocks).
     let kinds = available_kernels();
     let mut rng = Rng(29);
     for &(m, k, n) in &[
         (32usize, 600usize, 2048usize),
         (48, 600, 2080),
         (16, 600, 1024),
+        (72, 600, 128),
     ] {
         let a = rng.vec(m * k);
         let w = rng.vec(n * k);
@@ -391,6 +394,24 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
                 out[(m - 1) * n..],
                 "{kind} ({m}, {n}, {k}): last row alone"
             );
+            // A prefix of the columns: exactly those of the whole product (rounded up to whole
+            // strips of 16), the rest untouched.
+            for columns in [1, n.div_ceil(2), n] {
+                let mut prefix = vec![-3.0; m * n];
+                matmul_split_columns_on_this_thread(&a, m, &split, columns, &mut prefix).unwrap();
+                let written = columns.next_multiple_of(16).min(n);
+                for (r, (got, whole)) in prefix.chunks(n).zip(out.chunks(n)).enumerate() {
+                    assert_eq!(
+                        got[..written],
+                        whole[..written],
+                        "{kind}: row {r} of {columns}"
+                    );
+                    assert!(
+                        got[written..].iter().all(|&x| x == -3.0),
+                        "{kind}: past {columns}"
+                    );
+                }
+            }
             // Accumulating adds the product to what is there.
             let base = rng.vec(m * n);
             let mut sum = base.clone();
@@ -421,6 +442,15 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
         matmul_split_on_this_thread(&[1.0; 3], 1, &w, &mut out, false),
         Err(KernelError::ActivationLength { .. })
     ));
+    for columns in [0, 4] {
+        assert!(matches!(
+            matmul_split_columns_on_this_thread(&[1.0; 2], 1, &w, columns, &mut out),
+            Err(KernelError::Dimension {
+                name: "columns",
+                ..
+            })
+        ));
+    }
     // Rows that overlap, or a view that ends before its last row, are typed errors.
     assert!(matches!(
         SplitWeight::from_rows(&[1.0; 6], 1, 3, 2, best_kernel()),
