@@ -50,10 +50,11 @@ pub fn release_free_memory() {
 /// A reusable activation buffer whose contents start on a cache line.
 ///
 /// The forward passes keep one per intermediate and reuse it from layer to layer. The AMX
-/// kernel keeps its C tiles in the output itself when the output starts on a 64-byte line
-/// (its tiles are then whole lines), which saves copying every result through a separate
-/// accumulator; a `Vec`'s own alignment is only that of `f32`, so the buffer keeps a few spare
-/// values and starts its slice at the first line boundary.
+/// kernel stores its finished C tiles straight into an output that starts on a 64-byte line
+/// (and loads them from it when accumulating), because its tiles are then whole lines, which
+/// saves copying every result through a separate accumulator; a `Vec`'s own alignment is only
+/// that of `f32`, so the buffer keeps a few spare values and starts its slice at the first
+/// line boundary.
 #[derive(Debug, Default)]
 pub struct ScratchBuf(Vec<f32>);
 

@@ -34,9 +34,12 @@ use rayon::prelude::*;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
-use vla_kernels::{matmul_split_on_this_thread, KernelKind, SplitWeight};
+use vla_kernels::{
+    matmul_split_columns_on_this_thread, matmul_split_on_this_thread, KernelKind, SplitWeight,
+};
 
 use super::fastmath::{self, KeyRows, ShortKeys, ShortRows, SHORT_KEYS};
+use crate::alloc::ScratchBuf;
 
 /// Which keys a query may see.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -177,7 +180,7 @@ pub fn attention_into(
         if seg.k_len <= DIRECT_KEYS && k.stride == v.stride {
             direct_segment(q, k, v, seg, heads, head_dim, mask, scale, block);
         } else {
-            let results: Vec<Vec<f32>> = (0..heads)
+            let results: Vec<ScratchBuf> = (0..heads)
                 .into_par_iter()
                 .map(|h| {
                     let head = Head {
@@ -196,7 +199,7 @@ pub fn attention_into(
             for (h, result) in results.iter().enumerate() {
                 for (row, values) in block
                     .chunks_exact_mut(width)
-                    .zip(result.chunks_exact(head_dim))
+                    .zip(result.get(seg.q_len * head_dim).chunks_exact(head_dim))
                 {
                     row[h * head_dim..(h + 1) * head_dim].copy_from_slice(values);
                 }
@@ -335,14 +338,24 @@ impl Head {
         })
     }
 
-    /// Softmax of each row of `scores` (`[rows, keys]`, rows from query `i0`) over the keys its
-    /// query sees, left unnormalised: returns each row's sum, by which the row's output is
-    /// divided instead of dividing its hundreds of weights.
-    fn softmax(&self, scores: &mut [f32], keys: usize, i0: usize, sums: &mut Vec<f32>) {
+    /// Softmax of each row of `scores` (rows `stride` apart, from query `i0`) over the keys its
+    /// query sees among the first `keys`, left unnormalised: returns each row's sum, by which
+    /// the row's output is divided instead of dividing its hundreds of weights.
+    fn softmax(
+        &self,
+        scores: &mut [f32],
+        stride: usize,
+        keys: usize,
+        i0: usize,
+        sums: &mut Vec<f32>,
+    ) {
         let (lq, lk) = (self.seg.q_len, self.seg.k_len);
         sums.clear();
-        sums.extend(scores.chunks_exact_mut(keys).enumerate().map(|(r, row)| {
-            fastmath::softmax_weights_prefix(row, visible_keys(self.mask, i0 + r, lq, lk))
+        sums.extend(scores.chunks_exact_mut(stride).enumerate().map(|(r, row)| {
+            fastmath::softmax_weights_prefix(
+                &mut row[..keys],
+                visible_keys(self.mask, i0 + r, lq, lk),
+            )
         }));
     }
 }
@@ -362,14 +375,15 @@ fn normalise(block: &mut [f32], head_dim: usize, sums: &[f32]) {
 /// of the others: a row's products have the same shapes on the traced and the serving path and
 /// its result depends on its position alone (batching changes nothing either). The products run
 /// on this task's thread: the heads are already spread over the pool.
-fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
+fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> ScratchBuf {
     let Head {
         seg, col, head_dim, ..
     } = head;
     let qh = gather(q, seg.q_start, seg.q_len, col, head_dim);
     let kh = gather(k, seg.k_start, seg.k_len, col, head_dim);
     let vh = gather(v, seg.k_start, seg.k_len, col, head_dim);
-    let mut out = vec![0.0; seg.q_len * head_dim];
+    let mut result = ScratchBuf::default();
+    let out = result.sized(seg.q_len * head_dim);
     let (mut scores, mut sums) = (Vec::new(), Vec::new());
     for (i0, i1, keys) in head.blocks() {
         if keys == 0 {
@@ -386,47 +400,61 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
             head.scale,
             &mut scores,
         );
-        head.softmax(&mut scores, keys, i0, &mut sums);
+        head.softmax(&mut scores, keys, keys, i0, &mut sums);
         let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
         let block = &mut out[i0 * head_dim..i1 * head_dim];
         rows_times(&scores, rows, values, 1.0, block);
         normalise(block, head_dim, &sums);
     }
-    out
+    result
 }
 
 /// One head of one long segment on the AMX kernel with split bf16 operands ([`Products`],
 /// [`vla_kernels::SplitWeight`]).
 ///
-/// Each head's keys and values are packed once, as the weights of the `q·kᵀ` and `p·v`
-/// products: in one piece under a bidirectional mask, in chunks of [`QUERY_BLOCK`] keys under a
-/// causal one, so that a query block multiplies exactly the chunks it may see. The scale is
-/// applied to the queries before the product. Every row is computed by the same sequence of
-/// products whatever rows it shares them with (the kernel's rows are independent and its
-/// summation order does not depend on their number), which keeps the traced and serving paths
-/// and batching bit-identical as on faer.
-fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f32> {
+/// Each head's keys and values are packed once per layer, as the weights of the `q·kᵀ` and
+/// `p·v` products. The keys are one weight; a query block multiplies the prefix of them it may
+/// see ([`matmul_split_columns_on_this_thread`]), so its queries are converted once. The values
+/// are one weight under a bidirectional mask and chunks of [`QUERY_BLOCK`] keys under a causal
+/// one, which a block sums over the chunks it sees. The scale is applied to the queries before
+/// the product. Every row is computed by the same sequence of products whatever rows it shares
+/// them with (the kernel's rows are independent and its summation order does not depend on
+/// their number), which keeps the traced and serving paths and batching bit-identical as on
+/// faer.
+fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> ScratchBuf {
     let Head {
         seg, col, head_dim, ..
     } = head;
-    let d = head_dim;
+    let (d, lk) = (head_dim, seg.k_len);
+    let all_keys = SplitWeight::from_rows(
+        k.starting_at(seg.k_start, col),
+        k.stride,
+        lk,
+        d,
+        KernelKind::Amx,
+    )
+    .expect(SPLIT_SHAPES);
     let chunk = match head.mask {
-        AttentionMask::Bidirectional => seg.k_len,
+        AttentionMask::Bidirectional => lk,
         AttentionMask::Causal => QUERY_BLOCK,
     };
-    let chunks: Vec<(SplitWeight, SplitWeight)> = (0..seg.k_len.div_ceil(chunk))
+    let value_chunks: Vec<SplitWeight> = (0..lk.div_ceil(chunk))
         .map(|c| {
-            let len = chunk.min(seg.k_len - c * chunk);
-            let start = seg.k_start + c * chunk;
-            let (keys, values) = (k.starting_at(start, col), v.starting_at(start, col));
-            let keys = SplitWeight::from_rows(keys, k.stride, len, d, KernelKind::Amx);
-            let values = SplitWeight::from_k_major_rows(values, v.stride, d, len, KernelKind::Amx);
-            (keys.expect(SPLIT_SHAPES), values.expect(SPLIT_SHAPES))
+            let len = chunk.min(lk - c * chunk);
+            let values = v.starting_at(seg.k_start + c * chunk, col);
+            SplitWeight::from_k_major_rows(values, v.stride, d, len, KernelKind::Amx)
+                .expect(SPLIT_SHAPES)
         })
         .collect();
-    let mut out = vec![0.0; seg.q_len * d];
-    let (mut queries, mut staged, mut scores, mut sums) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    // Both on a cache line, so that the kernel stores its finished tiles straight into them
+    // (and loads the output's back from it when summing over value chunks). Every value a
+    // block reads is written first: the buffers are allocated once, not cleared per block.
+    let mut result = ScratchBuf::default();
+    let out = result.sized(seg.q_len * d);
+    // Scores keep a row stride of all the keys; a block fills the prefix it sees.
+    let mut scores_buf = ScratchBuf::default();
+    let scores_all = scores_buf.sized(QUERY_BLOCK.min(seg.q_len) * lk);
+    let (mut queries, mut staged, mut sums) = (Vec::new(), Vec::new(), Vec::new());
     for (i0, i1, keys) in head.blocks() {
         if keys == 0 {
             continue;
@@ -437,43 +465,29 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Vec<f
             let at = (seg.q_start + i) * q.stride + q.offset + col;
             queries.extend(q.data[at..at + d].iter().map(|x| x * head.scale));
         }
-        scores.clear();
-        scores.resize(rows * keys, 0.0);
-        let visible = &chunks[..keys.div_ceil(chunk)];
-        if let [(key_chunk, _)] = visible {
-            matmul_split_on_this_thread(&queries, rows, key_chunk, &mut scores, false)
-                .expect(SPLIT_SHAPES);
-        } else {
-            for (c, (key_chunk, _)) in visible.iter().enumerate() {
-                let len = key_chunk.n();
-                staged.clear();
-                staged.resize(rows * len, 0.0);
-                matmul_split_on_this_thread(&queries, rows, key_chunk, &mut staged, false)
-                    .expect(SPLIT_SHAPES);
-                for (row, part) in scores.chunks_exact_mut(keys).zip(staged.chunks_exact(len)) {
-                    row[c * chunk..c * chunk + len].copy_from_slice(part);
-                }
-            }
-        }
-        head.softmax(&mut scores, keys, i0, &mut sums);
+        let scores = &mut scores_all[..rows * lk];
+        matmul_split_columns_on_this_thread(&queries, rows, &all_keys, keys, scores)
+            .expect(SPLIT_SHAPES);
+        head.softmax(scores, lk, keys, i0, &mut sums);
         let block = &mut out[i0 * d..i1 * d];
-        if let [(_, value_chunk)] = visible {
-            matmul_split_on_this_thread(&scores, rows, value_chunk, block, false)
-                .expect(SPLIT_SHAPES);
-        } else {
-            for (c, (_, value_chunk)) in visible.iter().enumerate() {
-                let len = value_chunk.k();
+        let visible = &value_chunks[..keys.div_ceil(chunk)];
+        for (c, value_chunk) in visible.iter().enumerate() {
+            let (first, len) = (c * chunk, value_chunk.k());
+            let weights = if len == lk {
+                &scores[..]
+            } else {
                 staged.clear();
-                for row in scores.chunks_exact(keys) {
-                    staged.extend_from_slice(&row[c * chunk..c * chunk + len]);
+                for row in scores.chunks_exact(lk) {
+                    staged.extend_from_slice(&row[first..first + len]);
                 }
-                matmul_split_on_this_thread(&staged, rows, value_chunk, block, c > 0)
-                    .expect(SPLIT_SHAPES);
-            }
+                &staged[..]
+            };
+            matmul_split_on_this_thread(weights, rows, value_chunk, block, c > 0)
+                .expect(SPLIT_SHAPES);
         }
         normalise(block, d, &sums);
     }
-    out
+    result
 }
 
 /// Why the split products cannot fail: [`Products::usable`] lets them run only where AMX does
