@@ -307,8 +307,24 @@ unsafe fn compute_block(
                 } else {
                     &block
                 };
+                // Successive whole 2 × 2 blocks of a row pair hand over in their last k step:
+                // each C tile is stored as soon as its last product is issued and the next
+                // block's tile loaded in its place, while the other three still compute. Issued
+                // after all four products instead, the stores wait for the last of them and the
+                // next block's first product for the loads: 0.48 against 0.56 of the tile unit's
+                // peak in `amx_probe` (C swapped every 8 k steps).
+                let mut preloaded = false;
                 for sj in (nb..ne).step_by(2) {
                     let two_cols = sj + 1 < ne;
+                    let hand_over = two_rows && sj + 3 < ne;
+                    let next_source = |tiles: &CTiles| {
+                        [
+                            tiles.tile(ti, sj + 2 - nb),
+                            tiles.tile(ti, sj + 3 - nb),
+                            tiles.tile(ti + 1, sj + 2 - nb),
+                            tiles.tile(ti + 1, sj + 3 - nb),
+                        ]
+                    };
                     // The second tile of a pair may lie past the data when that tile is absent; such
                     // pointers are formed with wrapping_add and never dereferenced.
                     let a0 = panel.wrapping_add((ti * k_tiles + kb) * TILE_ELEMS);
@@ -346,7 +362,13 @@ unsafe fn compute_block(
                         store_stride: target.stride,
                         k_tiles: kcount,
                         load,
+                        preloaded,
+                        next: hand_over.then(|| NextBlock {
+                            c: next_source(source),
+                            c_stride: source.stride,
+                        }),
                     };
+                    preloaded = hand_over;
                     // SAFETY: the A and B tiles of k-tiles kb..kb+kcount exist for every tile the shape
                     // flags enable, and so do the C and store tiles (in the accumulator: 1 KiB each,
                     // 64-byte aligned; or in `out`: whole tiles of rows below
@@ -484,6 +506,11 @@ struct Micro {
     store_stride: usize,
     k_tiles: usize,
     load: bool,
+    /// The C tiles already hold this block's starting values (the previous block loaded them).
+    preloaded: bool,
+    /// The next whole 2 × 2 block of the same row pair, whose C tiles this block loads (or zeroes,
+    /// when `load` is false) as it stores its own in its last k step.
+    next: Option<NextBlock>,
     /// Starts of two runs of weight lines, from the next cache block, to pull into L2 over the
     /// k steps (null: none).
     prefetch: [*const u8; 2],
@@ -491,46 +518,66 @@ struct Micro {
     prefetch_lines: usize,
 }
 
+/// Where the next block's C tiles start (see [`Micro::next`]).
+struct NextBlock {
+    c: [*mut f32; 4],
+    c_stride: usize,
+}
+
 /// `C[2×2 tiles] (+)= A[2 row tiles] · B[2 strips]` over `k_tiles` k-tiles; `ROWS2`/`COLS2` switch off
-/// the second row tile / strip at the edges.
+/// the second row tile / strip at the edges. With [`Micro::next`] (whole blocks only) the last k
+/// step stores each C tile right after its last product and loads the next block's in its place.
 ///
 /// # Safety
 /// Tiles configured by [`TileConfig::full_tiles`]; every enabled A/B tile readable as `k_tiles`
-/// consecutive 1 KiB tiles; every enabled C pointer valid for 16 rows of 64 bytes `c_stride` apart,
-/// every enabled store pointer for 16 rows of 64 bytes `store_stride` apart; every non-null
-/// prefetch run inside one allocation for `prefetch_lines` lines of 64 bytes.
+/// consecutive 1 KiB tiles; every enabled C pointer (and every `next` one) valid for 16 rows of 64
+/// bytes `c_stride` apart, every enabled store pointer for 16 rows of 64 bytes `store_stride`
+/// apart; every non-null prefetch run inside one allocation for `prefetch_lines` lines of 64
+/// bytes; `next` only with `ROWS2 && COLS2`, and `preloaded` only right after a block that had
+/// this one as its `next`.
 #[inline(always)]
 unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;
     let (c, cs) = (&k.c, k.c_stride);
+    let (st, ss) = (&k.store, k.store_stride);
+    let lines = k.prefetch_lines;
+    let per_step = lines.div_ceil(k.k_tiles.max(1));
+    let prefetch_step = |t: usize| {
+        for run in k.prefetch.into_iter().filter(|p| !p.is_null()) {
+            for line in (t * per_step).min(lines)..((t + 1) * per_step).min(lines) {
+                // SAFETY: the run holds `lines` lines (contract above).
+                unsafe { _mm_prefetch::<_MM_HINT_T1>(run.add(line * TILE_ROW_BYTES).cast()) };
+            }
+        }
+    };
+    debug_assert!(k.next.is_none() || (ROWS2 && COLS2));
     // SAFETY: the contract above covers every tile access; tile registers are not Rust state.
     unsafe {
-        if k.load {
-            tile_load!("0", c[0], cs);
-            if COLS2 {
-                tile_load!("1", c[1], cs);
-            }
-            if ROWS2 {
-                tile_load!("2", c[2], cs);
+        match (k.preloaded, k.load) {
+            (true, _) => {}
+            (false, true) => {
+                tile_load!("0", c[0], cs);
                 if COLS2 {
-                    tile_load!("3", c[3], cs);
+                    tile_load!("1", c[1], cs);
+                }
+                if ROWS2 {
+                    tile_load!("2", c[2], cs);
+                    if COLS2 {
+                        tile_load!("3", c[3], cs);
+                    }
                 }
             }
-        } else {
-            tile_zero!("0");
-            tile_zero!("1");
-            tile_zero!("2");
-            tile_zero!("3");
+            (false, false) => {
+                tile_zero!("0");
+                tile_zero!("1");
+                tile_zero!("2");
+                tile_zero!("3");
+            }
         }
-        let lines = k.prefetch_lines;
-        let per_step = lines.div_ceil(k.k_tiles.max(1));
-        for t in 0..k.k_tiles {
+        let plain_steps = k.k_tiles - usize::from(k.next.is_some());
+        for t in 0..plain_steps {
             let off = t * TILE_ELEMS;
-            for run in k.prefetch.into_iter().filter(|p| !p.is_null()) {
-                for line in (t * per_step).min(lines)..((t + 1) * per_step).min(lines) {
-                    _mm_prefetch::<_MM_HINT_T1>(run.add(line * TILE_ROW_BYTES).cast());
-                }
-            }
+            prefetch_step(t);
             tile_load!("4", k.a0.add(off), row);
             tile_load!("6", k.b0.add(off), row);
             tile_dp!("0", "4", "6");
@@ -546,7 +593,34 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
                 }
             }
         }
-        let (st, ss) = (&k.store, k.store_stride);
+        if let Some(next) = &k.next {
+            let (t, (nc, ns)) = (k.k_tiles - 1, (&next.c, next.c_stride));
+            let off = t * TILE_ELEMS;
+            prefetch_step(t);
+            macro_rules! hand_over {
+                ($tile:literal, $i:expr) => {
+                    tile_store!($tile, st[$i], ss);
+                    if k.load {
+                        tile_load!($tile, nc[$i], ns);
+                    } else {
+                        tile_zero!($tile);
+                    }
+                };
+            }
+            tile_load!("4", k.a0.add(off), row);
+            tile_load!("6", k.b0.add(off), row);
+            tile_dp!("0", "4", "6");
+            hand_over!("0", 0);
+            tile_load!("7", k.b1.add(off), row);
+            tile_dp!("1", "4", "7");
+            hand_over!("1", 1);
+            tile_load!("5", k.a1.add(off), row);
+            tile_dp!("2", "5", "6");
+            hand_over!("2", 2);
+            tile_dp!("3", "5", "7");
+            hand_over!("3", 3);
+            return;
+        }
         tile_store!("0", st[0], ss);
         if COLS2 {
             tile_store!("1", st[1], ss);
