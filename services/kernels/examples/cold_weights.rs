@@ -16,11 +16,13 @@ mod common;
 use std::time::Instant;
 use vla_kernels::{best_kernel, detection_report, matmul_bf16, PackedWeight};
 
-/// The flow head's Linear shapes, as (k = in features, n = out features).
-const FLOW_SHAPES: [(usize, usize); 4] = [(1024, 3072), (1024, 1024), (1024, 5632), (2816, 1024)];
+/// One layer's Linear shapes, as (k = in features, n = out features).
+type Layer = [(usize, usize); 4];
+/// The flow head's.
+const FLOW_SHAPES: Layer = [(1024, 3072), (1024, 1024), (1024, 5632), (2816, 1024)];
 /// The LLM's.
-const LLM_SHAPES: [(usize, usize); 4] = [(2048, 6144), (2048, 2048), (2048, 11264), (5632, 2048)];
-/// Layers of the head.
+const LLM_SHAPES: Layer = [(2048, 6144), (2048, 2048), (2048, 11264), (5632, 2048)];
+/// Layers of either stack.
 const LAYERS: usize = 24;
 /// Timed rounds per loop; the fastest is reported.
 const ROUNDS: usize = 5;
@@ -110,7 +112,7 @@ fn main() {
     );
 }
 
-fn parse_args() -> Result<(usize, usize, [(usize, usize); 4]), String> {
+fn parse_args() -> Result<(usize, usize, Layer), String> {
     let (mut m, mut threads, mut shapes) = (120, rayon::current_num_threads(), FLOW_SHAPES);
     let mut args = std::env::args().skip(1);
     while let Some(flag) = args.next() {
