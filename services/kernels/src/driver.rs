@@ -216,8 +216,8 @@ unsafe fn blocks_serial<K: Kernel>(
     {
         let rows = a.len() / a_k;
         convert(a, rows, panel.as_mut_ptr());
-        // SAFETY: the panel holds panel_bytes(block_rows ≥ rows) bytes from the aligned cache, converted
-        // above; this thread owns every strip of this block of `out`.
+        // SAFETY: the panel holds panel_bytes(block_rows ≥ rows) bytes from the aligned cache,
+        // converted above; this thread owns every strip of this block of `out`.
         unsafe {
             K::compute(
                 w,
