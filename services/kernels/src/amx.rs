@@ -311,8 +311,8 @@ unsafe fn compute_block(
                 // each C tile is stored as soon as its last product is issued and the next
                 // block's tile loaded in its place, while the other three still compute. Issued
                 // after all four products instead, the stores wait for the last of them and the
-                // next block's first product for the loads: 0.48 against 0.56 of the tile unit's
-                // peak in `amx_probe` (C swapped every 8 k steps).
+                // next block's first product for the loads: 5–8% slower at 288 rows on one core
+                // (`gemm_bench`, 2048 × 6144 and 5632 × 2048).
                 let mut preloaded = false;
                 for sj in (nb..ne).step_by(2) {
                     let two_cols = sj + 1 < ne;
