@@ -136,6 +136,25 @@ multiversion! {
 }
 
 multiversion! {
+    /// `row += bias`, elementwise (a Linear layer's bias on one output row).
+    fn add_row(row: &mut [f32], bias: &[f32]) {
+        for (y, b) in row.iter_mut().zip(bias) {
+            *y += b;
+        }
+    }
+}
+
+multiversion! {
+    /// `residual += product + bias`, elementwise (a Linear layer's output added to the
+    /// residual stream, its bias first).
+    fn add_biased_row(residual: &mut [f32], product: &[f32], bias: &[f32]) {
+        for ((r, p), b) in residual.iter_mut().zip(product).zip(bias) {
+            *r += *p + b;
+        }
+    }
+}
+
+multiversion! {
     /// `out = silu(gate) ⊙ value` for one row.
     fn swiglu_row(out: &mut [f32], gate: &[f32], value: &[f32]) {
         for ((o, &g), &v) in out.iter_mut().zip(gate).zip(value) {

@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use safetensors::Dtype;
 use vla_kernels::{f32_kernel_available, matmul_bf16, matmul_f32, PackedF32, PackedWeight};
 
+use crate::layers::fastmath;
 use crate::precision::{KernelKind, Precision};
 use crate::weights::Weights;
 use crate::{Result, RuntimeError};
@@ -363,17 +364,11 @@ impl Linear {
         residual: &mut [f32],
     ) {
         self.product(x, rows, product);
+        // Baseline-compiled, these loops ran four lanes wide (SSE): the 12-layer ViT spent 3%
+        // of a bf16 pass in them.
         let add = |(res, prod): (&mut [f32], &[f32])| match &self.bias {
-            Some(bias) => {
-                for ((r, p), b) in res.iter_mut().zip(prod).zip(bias) {
-                    *r += *p + b;
-                }
-            }
-            None => {
-                for (r, p) in res.iter_mut().zip(prod) {
-                    *r += p;
-                }
-            }
+            Some(bias) => fastmath::add_biased_row(res, prod, bias),
+            None => fastmath::add_row(res, prod),
         };
         let width = self.out_features;
         if residual.len() >= BIAS_PARALLEL_MIN {
@@ -430,9 +425,7 @@ impl Linear {
         }
         let finish = |row: &mut [f32]| {
             if let Some(bias) = &self.bias {
-                for (y, b) in row.iter_mut().zip(bias) {
-                    *y += b;
-                }
+                fastmath::add_row(row, bias);
             }
             if let Some(activation) = activation {
                 activation(row);
