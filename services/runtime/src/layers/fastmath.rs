@@ -136,10 +136,11 @@ multiversion! {
 }
 
 multiversion! {
-    /// `row += bias`, elementwise (a Linear layer's bias on one output row).
-    fn add_row(row: &mut [f32], bias: &[f32]) {
-        for (y, b) in row.iter_mut().zip(bias) {
-            *y += b;
+    /// `row += other`, elementwise (a Linear layer's bias on one output row, or a product
+    /// onto the residual stream).
+    fn add_row(row: &mut [f32], other: &[f32]) {
+        for (y, x) in row.iter_mut().zip(other) {
+            *y += x;
         }
     }
 }

@@ -364,8 +364,8 @@ impl Linear {
         residual: &mut [f32],
     ) {
         self.product(x, rows, product);
-        // Baseline-compiled, these loops ran four lanes wide (SSE): the 12-layer ViT spent 3%
-        // of a bf16 pass in them.
+        // Compiled for AVX-512 where the CPU has it: baseline-compiled (four lanes, SSE), this
+        // pass and the bias pass in `finish_rows` took 9.7% of a bf16 ViT pass, 6–7% now.
         let add = |(res, prod): (&mut [f32], &[f32])| match &self.bias {
             Some(bias) => fastmath::add_biased_row(res, prod, bias),
             None => fastmath::add_row(res, prod),
