@@ -156,6 +156,18 @@ multiversion! {
 }
 
 multiversion! {
+    /// The rotary embedding of one head vector split in halves: each pair `(lo[i], hi[i])`
+    /// turned by the angle whose cosine and sine are `cos[i]`, `sin[i]`.
+    fn rotate_halves(lo: &mut [f32], hi: &mut [f32], cos: &[f32], sin: &[f32]) {
+        for (((a, b), &c), &s) in lo.iter_mut().zip(hi).zip(cos).zip(sin) {
+            let (x0, x1) = (*a, *b);
+            *a = x0 * c - x1 * s;
+            *b = x1 * c + x0 * s;
+        }
+    }
+}
+
+multiversion! {
     /// `out = silu(gate) ⊙ value` for one row.
     fn swiglu_row(out: &mut [f32], gate: &[f32], value: &[f32]) {
         for ((o, &g), &v) in out.iter_mut().zip(gate).zip(value) {

@@ -11,6 +11,7 @@
 
 use rayon::prelude::*;
 
+use crate::layers::fastmath;
 use crate::weights::Weights;
 use crate::Result;
 
@@ -95,11 +96,9 @@ impl Rope {
                     for h in 0..heads {
                         let base = offset + h * head_dim;
                         let (lo, hi) = row[base..base + head_dim].split_at_mut(half);
-                        for (((a, b), &c), &s) in lo.iter_mut().zip(hi).zip(cos).zip(sin) {
-                            let (x0, x1) = (*a, *b);
-                            *a = x0 * c - x1 * s;
-                            *b = x1 * c + x0 * s;
-                        }
+                        // Compiled for AVX-512 where the CPU has it: baseline-compiled (SSE),
+                        // the rotation was 1.7% of a bf16 LLM pass.
+                        fastmath::rotate_halves(lo, hi, cos, sin);
                     }
                 }
             });
