@@ -309,10 +309,7 @@ impl Partials {
     fn add_all(&self, set: &[Mutex<ScratchBuf>], y: &mut [f32]) {
         let len = y.len();
         for partial in set {
-            let partial = lock(partial);
-            for (a, b) in y.iter_mut().zip(partial.get(len)) {
-                *a += b;
-            }
+            fastmath::add_row(y, lock(partial).get(len));
         }
     }
 }
