@@ -99,6 +99,7 @@ impl Kernel for Amx {
 
     unsafe fn convert_split(
         a: &[f32],
+        a_stride: usize,
         split: Split,
         rows: usize,
         r0: usize,
@@ -111,7 +112,7 @@ impl Kernel for Amx {
             // SAFETY: as in `convert`, with k_tiles = 3·seg_tiles.
             unsafe {
                 convert_split_chunks(
-                    a.as_ptr().add(r * split.k),
+                    a.as_ptr().add(r * a_stride),
                     split.k,
                     seg_tiles,
                     panel.add(panel_row(r, 3 * seg_tiles)),

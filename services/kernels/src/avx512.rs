@@ -66,6 +66,7 @@ impl Kernel for Avx512Bf16 {
 
     unsafe fn convert_split(
         a: &[f32],
+        a_stride: usize,
         split: Split,
         _rows: usize,
         r0: usize,
@@ -78,7 +79,7 @@ impl Kernel for Avx512Bf16 {
             // SAFETY: as in `convert`, with row stride 3·seg = k_pad.
             unsafe {
                 convert_split_chunks(
-                    a.as_ptr().add(r * split.k),
+                    a.as_ptr().add(r * a_stride),
                     split.k,
                     seg_chunks,
                     panel.add(r * 3 * split.seg),

@@ -44,15 +44,17 @@ pub(crate) trait Kernel {
     );
 
     /// Like [`Kernel::convert`] for the left operand of a split product ([`crate::SplitWeight`]):
-    /// row `r` of `a` (row stride `split.k`) becomes `[hi, lo, hi]`, each part `split.seg` long
-    /// (zero past `split.k`), with `hi = bf16(x)` and `lo = bf16(x − hi)`. The default stages the
-    /// three parts in f32 and converts them as a whole row; the x86 kernels write them straight
-    /// from `a`.
+    /// row `r` of `a` (its `split.k` values from `r · a_stride` on) becomes `[hi, lo, hi]`, each
+    /// part `split.seg` long (zero past `split.k`), with `hi = bf16(x)` and `lo = bf16(x − hi)`.
+    /// The default stages the three parts in f32 and converts them as a whole row; the x86
+    /// kernels write them straight from `a`.
     ///
     /// # Safety
-    /// As [`Kernel::convert`] with `k_pad = 3 · split.seg`.
+    /// As [`Kernel::convert`] with `k_pad = 3 · split.seg`, and `a.len() >= (rows − 1) · a_stride
+    /// + split.k`, `a_stride >= split.k`.
     unsafe fn convert_split(
         a: &[f32],
+        a_stride: usize,
         split: Split,
         rows: usize,
         r0: usize,
@@ -64,7 +66,7 @@ pub(crate) trait Kernel {
         let mut staged = vec![0.0f32; rows * k_pad];
         for r in r0..r1 {
             let parts = &mut staged[r * k_pad..(r + 1) * k_pad];
-            for (i, &x) in a[r * k..(r + 1) * k].iter().enumerate() {
+            for (i, &x) in a[r * a_stride..r * a_stride + k].iter().enumerate() {
                 let hi = f32::from_bits(u32::from(bf16_bits_rne(x)) << 16);
                 (parts[i], parts[seg + i], parts[2 * seg + i]) = (x, x - hi, x);
             }
@@ -155,19 +157,23 @@ unsafe fn rows_serial<K: Kernel>(
     let (k, k_pad) = (w.k(), w.k_pad());
     // SAFETY: forwarded contract; `convert` gets whole row blocks of `a` and a panel sized for them.
     unsafe {
-        blocks_serial::<K>(a, m, k, w, w.strips(), out, accumulate, |a, rows, panel| {
-            K::convert(a, k, k_pad, rows, 0, rows, panel)
+        blocks_serial::<K>(m, w, w.strips(), out, accumulate, |r0, rows, panel| {
+            K::convert(&a[r0 * k..], k, k_pad, rows, 0, rows, panel)
         })
     }
 }
 
-/// [`run`] for a split product (`a` is `[m × split.k]`, `w` packed with [`Split`] parts), on this
-/// thread, over the first `strips` strips of `w` (the columns past them are left untouched).
+/// [`run`] for a split product (`a` holds `m` rows of `split.k` values, `a_stride` apart; `w`
+/// packed with [`Split`] parts), on this thread, over the first `strips` strips of `w` (the
+/// columns past them are left untouched).
 ///
 /// # Safety
-/// As [`run`], with `0 < strips <= w.strips()`.
+/// As [`run`], with `0 < strips <= w.strips()`, `a_stride >= split.k` and
+/// `a.len() >= (m − 1) · a_stride + split.k`.
+#[allow(clippy::too_many_arguments)]
 pub(crate) unsafe fn run_split<K: Kernel>(
     a: &[f32],
+    a_stride: usize,
     m: usize,
     split: Split,
     w: &PackedWeight,
@@ -175,47 +181,35 @@ pub(crate) unsafe fn run_split<K: Kernel>(
     out: &mut [f32],
     accumulate: bool,
 ) {
-    // SAFETY: forwarded contract; the panel of `w.k_pad() = 3 · split.seg` holds the three parts.
+    // SAFETY: forwarded contract; the panel of `w.k_pad() = 3 · split.seg` holds the three parts,
+    // and each block's rows lie in `a` from its first row on.
     unsafe {
-        blocks_serial::<K>(
-            a,
-            m,
-            split.k,
-            w,
-            strips,
-            out,
-            accumulate,
-            |a, rows, panel| K::convert_split(a, split, rows, 0, rows, panel),
-        )
+        blocks_serial::<K>(m, w, strips, out, accumulate, |r0, rows, panel| {
+            K::convert_split(&a[r0 * a_stride..], a_stride, split, rows, 0, rows, panel)
+        })
     }
 }
 
-/// Row blocks of `a` (row length `a_k`) in turn: each converted by `convert(block, rows, panel)`
-/// into a panel for `w`, then multiplied over strips `0..strips`.
+/// The `m` rows in blocks, in turn: each converted by `convert(first_row, rows, panel)` into a
+/// panel for `w`, then multiplied over strips `0..strips`.
 ///
 /// # Safety
 /// As [`run`]; `convert` must fill the panel as [`Kernel::convert`] does, the caller owns
 /// `out` exclusively, and `0 < strips <= w.strips()`.
-#[allow(clippy::too_many_arguments)]
 unsafe fn blocks_serial<K: Kernel>(
-    a: &[f32],
     m: usize,
-    a_k: usize,
     w: &PackedWeight,
     strips: usize,
     out: &mut [f32],
     accumulate: bool,
-    convert: impl Fn(&[f32], usize, *mut u8),
+    convert: impl Fn(usize, usize, *mut u8),
 ) {
     let n = w.n();
     let block_rows = even_blocks(m, K::MC);
     let mut panel = take(Slot::Panel, K::panel_bytes(block_rows, w.k_pad()));
-    for (out, a) in out
-        .chunks_mut(block_rows * n)
-        .zip(a.chunks(block_rows * a_k))
-    {
-        let rows = a.len() / a_k;
-        convert(a, rows, panel.as_mut_ptr());
+    for (b, out) in out.chunks_mut(block_rows * n).enumerate() {
+        let rows = out.len() / n;
+        convert(b * block_rows, rows, panel.as_mut_ptr());
         // SAFETY: the panel holds panel_bytes(block_rows ≥ rows) bytes from the aligned cache,
         // converted above; this thread owns every strip of this block of `out`.
         unsafe {

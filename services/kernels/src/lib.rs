@@ -109,7 +109,10 @@ mod split;
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};
-pub use split::{matmul_split_columns_on_this_thread, matmul_split_on_this_thread, SplitWeight};
+pub use split::{
+    matmul_split_columns_on_this_thread, matmul_split_on_this_thread,
+    matmul_split_strided_on_this_thread, SplitWeight,
+};
 
 /// A bf16 GEMM implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -221,14 +224,8 @@ pub(crate) fn check_lengths(
     n: usize,
     k: usize,
 ) -> Result<(), KernelError> {
-    let overflow = |d: usize| KernelError::Dimension {
-        name: "m",
-        value: m,
-        min: 0,
-        max: usize::MAX / d,
-    };
-    let expected_a = m.checked_mul(k).ok_or_else(|| overflow(k))?;
-    let expected_out = m.checked_mul(n).ok_or_else(|| overflow(n))?;
+    let expected_a = m.checked_mul(k).ok_or_else(|| rows_overflow(m, k))?;
+    m.checked_mul(n).ok_or_else(|| rows_overflow(m, n))?;
     if a_len != expected_a {
         return Err(KernelError::ActivationLength {
             m,
@@ -237,15 +234,31 @@ pub(crate) fn check_lengths(
             actual: a_len,
         });
     }
-    if out_len != expected_out {
+    check_output(out_len, m, n)
+}
+
+/// Checks that an output of `out_len` values is `m × n`.
+pub(crate) fn check_output(out_len: usize, m: usize, n: usize) -> Result<(), KernelError> {
+    let expected = m.checked_mul(n).ok_or_else(|| rows_overflow(m, n))?;
+    if out_len != expected {
         return Err(KernelError::OutputLength {
             m,
             n,
-            expected: expected_out,
+            expected,
             actual: out_len,
         });
     }
     Ok(())
+}
+
+/// `m` rows of `per_row` values overflow.
+pub(crate) fn rows_overflow(m: usize, per_row: usize) -> KernelError {
+    KernelError::Dimension {
+        name: "m",
+        value: m,
+        min: 0,
+        max: usize::MAX / per_row.max(1),
+    }
 }
 
 /// `out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ` (row-major, f32), added to `out` instead when `accumulate`,

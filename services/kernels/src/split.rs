@@ -1,6 +1,6 @@
 //! Split-bf16 products: near-f32 accuracy from the bf16 units, for products of two activations.
 //!
-//! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix form. Every f32
+//! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix and strided forms. Every f32
 //! operand `x` is taken as `hi + lo` with `hi = bf16(x)` and `lo = bf16(x − hi)`, and the product as
 //! `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16 term dropped, `lo_a·lo_w`, and the rounding
 //! of the `lo` parts leave about 16 of f32's 24 significand bits, 256 times closer to the f32
@@ -11,7 +11,9 @@
 //! for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
 
 use crate::pack::{PackedWeight, Rows, Source, Split, STRIP};
-use crate::{check_lengths, kernel_available, KernelError, KernelKind};
+use crate::{
+    check_lengths, check_output, kernel_available, rows_overflow, KernelError, KernelKind,
+};
 
 /// A weight `[n × k]` packed in three parts for split products.
 ///
@@ -102,7 +104,51 @@ pub fn matmul_split_on_this_thread(
     out: &mut [f32],
     accumulate: bool,
 ) -> Result<(), KernelError> {
-    split_product(a, m, w, w.packed.strips(), out, accumulate)
+    check_lengths(a.len(), out.len(), m, w.n(), w.k())?;
+    split_product(a, w.k(), m, w, w.packed.strips(), out, accumulate)
+}
+
+/// Like [`matmul_split_on_this_thread`] with the rows of `a` `a_stride` values apart: row `r`
+/// is `a[r·a_stride ..][..k]`, so the product can read columns of a wider matrix in place
+/// (causal attention's weights for one chunk of keys are columns of a block's scores).
+///
+/// Errors as [`matmul_split_on_this_thread`], except that `a` must hold at least
+/// `(m − 1)·a_stride + k` values ([`KernelError::ActivationLength`] with that as `expected`),
+/// and [`KernelError::Dimension`] for `a_stride < k`.
+pub fn matmul_split_strided_on_this_thread(
+    a: &[f32],
+    a_stride: usize,
+    m: usize,
+    w: &SplitWeight,
+    out: &mut [f32],
+    accumulate: bool,
+) -> Result<(), KernelError> {
+    let k = w.k();
+    if a_stride < k {
+        return Err(KernelError::Dimension {
+            name: "a_stride",
+            value: a_stride,
+            min: k,
+            max: usize::MAX,
+        });
+    }
+    check_output(out.len(), m, w.n())?;
+    let needed = match m {
+        0 => 0,
+        m => (m - 1)
+            .checked_mul(a_stride)
+            .and_then(|rows| rows.checked_add(k))
+            .ok_or_else(|| rows_overflow(m, a_stride))?,
+    };
+    if a.len() < needed {
+        return Err(KernelError::ActivationLength {
+            m,
+            k,
+            expected: needed,
+            actual: a.len(),
+        });
+    }
+    split_product(a, a_stride, m, w, w.packed.strips(), out, accumulate)
 }
 
 /// Like [`matmul_split_on_this_thread`] (without accumulation) for the first `columns` outputs
@@ -127,12 +173,15 @@ pub fn matmul_split_columns_on_this_thread(
             max: w.n(),
         });
     }
-    split_product(a, m, w, columns.div_ceil(STRIP), out, false)
+    check_lengths(a.len(), out.len(), m, w.n(), w.k())?;
+    split_product(a, w.k(), m, w, columns.div_ceil(STRIP), out, false)
 }
 
-/// The split product over strips `..strips` (`0 < strips <= w.packed.strips()`).
+/// The split product over strips `..strips` (`0 < strips <= w.packed.strips()`), its lengths
+/// checked by the caller: `a` holds `m` rows `a_stride >= k` apart, `out` is `[m × n]`.
 fn split_product(
     a: &[f32],
+    a_stride: usize,
     m: usize,
     w: &SplitWeight,
     strips: usize,
@@ -140,15 +189,14 @@ fn split_product(
     accumulate: bool,
 ) -> Result<(), KernelError> {
     let packed = &w.packed;
-    check_lengths(a.len(), out.len(), m, packed.n(), w.split.k)?;
     kernel_available(packed.kind())?;
     if m == 0 {
         return Ok(());
     }
     let split = w.split;
-    // SAFETY: `kernel_available` passed just above for this kind; lengths were checked, and
-    // `strips` is within the weight's (both callers).
+    // SAFETY: `kernel_available` passed just above for this kind; lengths were checked by every
+    // caller, and `strips` is within the weight's.
     crate::on_kernel!(packed.kind(), K => unsafe {
-        crate::driver::run_split::<K>(a, m, split, packed, strips, out, accumulate)
+        crate::driver::run_split::<K>(a, a_stride, m, split, packed, strips, out, accumulate)
     })
 }

@@ -8,8 +8,8 @@
 use half::bf16;
 use vla_kernels::{
     available_kernels, best_kernel, detection_report, matmul_bf16,
-    matmul_split_columns_on_this_thread, matmul_split_on_this_thread, KernelError, KernelKind,
-    PackedWeight, SplitWeight,
+    matmul_split_columns_on_this_thread, matmul_split_on_this_thread,
+    matmul_split_strided_on_this_thread, KernelError, KernelKind, PackedWeight, SplitWeight,
 };
 
 /// Small deterministic generator (SplitMix64), so failures reproduce.
@@ -468,6 +468,70 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
         })
     ));
     println!("kernels run: {}", ran(&kinds));
+}
+
+#[test]
+fn strided_split_products_read_columns_of_a_wider_matrix_in_place() {
+    let mut rng = Rng(17);
+    // (m, k, n, wide, first): a chunk of 64 keys out of 200, an odd chunk, one row.
+    for (m, k, n, wide, first) in [
+        (40, 64, 48, 200, 64),
+        (21, 37, 19, 90, 50),
+        (1, 45, 16, 45, 0),
+    ] {
+        let a = rng.vec(m * wide);
+        let w = rng.vec(n * k);
+        let base = rng.vec(m * n);
+        let gathered: Vec<f32> = a
+            .chunks_exact(wide)
+            .flat_map(|row| row[first..first + k].iter().copied())
+            .collect();
+        for &kind in &available_kernels() {
+            let split = SplitWeight::from_rows(&w, k, n, k, kind).unwrap();
+            for accumulate in [false, true] {
+                let mut want = base.clone();
+                matmul_split_on_this_thread(&gathered, m, &split, &mut want, accumulate).unwrap();
+                let mut got = base.clone();
+                let view = &a[first..first + (m - 1) * wide + k];
+                matmul_split_strided_on_this_thread(view, wide, m, &split, &mut got, accumulate)
+                    .unwrap();
+                assert_eq!(
+                    got.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    want.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                    "{kind} m={m} k={k} n={n} stride {wide} from column {first}, accumulate={accumulate}"
+                );
+            }
+        }
+    }
+    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, best_kernel()).unwrap();
+    let mut out = vec![5.0; 2 * 3];
+    assert_eq!(
+        matmul_split_strided_on_this_thread(&[1.0; 5], 4, 2, &w, &mut out, false).unwrap_err(),
+        KernelError::ActivationLength {
+            m: 2,
+            k: 2,
+            expected: 6,
+            actual: 5
+        }
+    );
+    assert!(matches!(
+        matmul_split_strided_on_this_thread(&[1.0; 6], 1, 2, &w, &mut out, false),
+        Err(KernelError::Dimension {
+            name: "a_stride",
+            ..
+        })
+    ));
+    assert!(matches!(
+        matmul_split_strided_on_this_thread(&[1.0; 6], 4, 2, &w, &mut out[..5], false),
+        Err(KernelError::OutputLength { .. })
+    ));
+    assert!(
+        out.iter().all(|v| *v == 5.0),
+        "out must be untouched on error"
+    );
+    // (m − 1)·stride + k values are enough: the last row needs no padding after it.
+    matmul_split_strided_on_this_thread(&[1.0; 6], 4, 2, &w, &mut out, false).unwrap();
+    assert_eq!(out, [2.0; 6]);
 }
 
 #[test]

@@ -35,7 +35,8 @@ use rayon::prelude::*;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use vla_kernels::{
-    matmul_split_columns_on_this_thread, matmul_split_on_this_thread, KernelKind, SplitWeight,
+    matmul_split_columns_on_this_thread, matmul_split_strided_on_this_thread, KernelKind,
+    SplitWeight,
 };
 
 use super::fastmath::{self, KeyRows, ShortKeys, ShortRows, SHORT_KEYS};
@@ -180,30 +181,20 @@ pub fn attention_into(
         if seg.k_len <= DIRECT_KEYS && k.stride == v.stride {
             direct_segment(q, k, v, seg, heads, head_dim, mask, scale, block);
         } else {
-            let results: Vec<ScratchBuf> = (0..heads)
-                .into_par_iter()
-                .map(|h| {
-                    let head = Head {
-                        seg,
-                        col: h * head_dim,
-                        head_dim,
-                        scale,
-                        mask,
-                    };
-                    match products {
-                        Products::F32 => head_attention(q, k, v, head),
-                        Products::SplitBf16 => head_attention_split(q, k, v, head),
-                    }
-                })
-                .collect();
-            for (h, result) in results.iter().enumerate() {
-                for (row, values) in block
-                    .chunks_exact_mut(width)
-                    .zip(result.get(seg.q_len * head_dim).chunks_exact(head_dim))
-                {
-                    row[h * head_dim..(h + 1) * head_dim].copy_from_slice(values);
+            let columns = HeadColumns::new(block, width);
+            (0..heads).into_par_iter().for_each(|h| {
+                let head = Head {
+                    seg,
+                    col: h * head_dim,
+                    head_dim,
+                    scale,
+                    mask,
+                };
+                match products {
+                    Products::F32 => head_attention(q, k, v, head, &columns),
+                    Products::SplitBf16 => head_attention_split(q, k, v, head, &columns),
                 }
-            }
+            });
         }
     });
 }
@@ -360,53 +351,153 @@ impl Head {
     }
 }
 
-/// Divides each output row by its softmax sum; a row that sees no key has zero weights and
-/// stays zero.
-fn normalise(block: &mut [f32], head_dim: usize, sums: &[f32]) {
-    for (row, &sum) in block.chunks_exact_mut(head_dim).zip(sums) {
-        if sum > 0.0 {
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|x| *x *= inv);
+/// One long segment's output rows (`[q_len, width]`), written by its heads in parallel: each
+/// head only its own columns.
+///
+/// Each head divides its rows by their softmax sums as it stores them here, straight from the
+/// block it just computed: gathering whole heads first and copying them into place afterwards
+/// cost a pass over the output, on one thread for the LLM's single prompt (the copy was 8% of
+/// an LLM layer's attention in `attention_bench`).
+#[derive(Clone, Copy)]
+struct HeadColumns {
+    rows: *mut f32,
+    len: usize,
+    width: usize,
+}
+
+// SAFETY: the pointer is only written through `store_normalised`, whose callers (one task per
+// head) write disjoint columns of rows that the segment's task borrows mutably for the whole
+// parallel region over its heads.
+unsafe impl Send for HeadColumns {}
+// SAFETY: see `Send`.
+unsafe impl Sync for HeadColumns {}
+
+impl HeadColumns {
+    fn new(rows: &mut [f32], width: usize) -> Self {
+        HeadColumns {
+            rows: rows.as_mut_ptr(),
+            len: rows.len(),
+            width,
         }
     }
+
+    /// The head's columns of rows `i0..i1`, whose queries see no key: zero.
+    ///
+    /// # Safety
+    /// As [`HeadColumns::store_normalised`].
+    unsafe fn store_zeros(&self, i0: usize, i1: usize, col: usize, head_dim: usize) {
+        for i in i0..i1 {
+            // SAFETY: forwarded contract.
+            unsafe { self.store_row(i, col, head_dim, |out| out.fill(0.0)) };
+        }
+    }
+
+    /// Row `i`, columns `col..col + head_dim`, handed to `write`.
+    ///
+    /// # Safety
+    /// As [`HeadColumns::store_normalised`].
+    unsafe fn store_row(
+        &self,
+        i: usize,
+        col: usize,
+        head_dim: usize,
+        write: impl FnOnce(&mut [f32]),
+    ) {
+        let at = i * self.width + col;
+        // A violated segment layout would write outside the rows: refuse it outright.
+        assert!(at + head_dim <= self.len && col + head_dim <= self.width);
+        // SAFETY: inside the segment's rows (checked above); these columns belong to the
+        // calling head alone (the caller's contract).
+        write(unsafe { std::slice::from_raw_parts_mut(self.rows.add(at), head_dim) });
+    }
+
+    /// Row `i0 + r`, columns `col..col + head_dim` ← `block` row `r` divided by `sums[r]`; a
+    /// row that sees no key has zero weights and stays zero.
+    ///
+    /// # Safety
+    /// During the parallel region over the segment's heads, no other task touches columns
+    /// `col..col + head_dim` (each head owns its own).
+    unsafe fn store_normalised(
+        &self,
+        i0: usize,
+        col: usize,
+        head_dim: usize,
+        block: &[f32],
+        sums: &[f32],
+    ) {
+        for (r, (values, &sum)) in block.chunks_exact(head_dim).zip(sums).enumerate() {
+            let write = |out: &mut [f32]| {
+                if sum > 0.0 {
+                    fastmath::scaled_into(out, values, 1.0 / sum);
+                } else {
+                    out.copy_from_slice(values);
+                }
+            };
+            // SAFETY: forwarded contract.
+            unsafe { self.store_row(i0 + r, col, head_dim, write) };
+        }
+    }
+}
+
+/// Per-thread buffers of the long schedule, reused from head to head and layer to layer: a
+/// fresh zero-filled set per head was 3–4% of a layer's attention (`memset`).
+#[derive(Default)]
+struct HeadScratch {
+    scores: ScratchBuf,
+    block: ScratchBuf,
+    queries: Vec<f32>,
+    sums: Vec<f32>,
+}
+
+thread_local! {
+    static HEAD_SCRATCH: std::cell::RefCell<HeadScratch> = std::cell::RefCell::default();
+}
+
+/// Runs `f` with this thread's [`HeadScratch`]. Nothing inside a head's work calls into rayon,
+/// so the buffers are never lent twice; a fresh set covers the case all the same.
+fn with_head_scratch<R>(f: impl FnOnce(&mut HeadScratch) -> R) -> R {
+    HEAD_SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut scratch) => f(&mut scratch),
+        Err(_) => f(&mut HeadScratch::default()),
+    })
 }
 
 /// One head of one long segment on faer, in f32. [`rows_times`] computes each row independently
 /// of the others: a row's products have the same shapes on the traced and the serving path and
 /// its result depends on its position alone (batching changes nothing either). The products run
 /// on this task's thread: the heads are already spread over the pool.
-fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> ScratchBuf {
+fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns) {
     let Head {
         seg, col, head_dim, ..
     } = head;
     let qh = gather(q, seg.q_start, seg.q_len, col, head_dim);
     let kh = gather(k, seg.k_start, seg.k_len, col, head_dim);
     let vh = gather(v, seg.k_start, seg.k_len, col, head_dim);
-    let mut result = ScratchBuf::default();
-    let out = result.sized(seg.q_len * head_dim);
-    let (mut scores, mut sums) = (Vec::new(), Vec::new());
-    for (i0, i1, keys) in head.blocks() {
-        if keys == 0 {
-            continue;
+    with_head_scratch(|scratch| {
+        for (i0, i1, keys) in head.blocks() {
+            if keys == 0 {
+                // SAFETY: this head's own columns (see `HeadColumns`).
+                unsafe { out.store_zeros(i0, i1, col, head_dim) };
+                continue;
+            }
+            let rows = i1 - i0;
+            let scores = scratch.scores.sized(rows * keys);
+            let key_rows = MatRef::from_row_major_slice(&kh[..keys * head_dim], keys, head_dim);
+            rows_times(
+                &qh[i0 * head_dim..i1 * head_dim],
+                rows,
+                key_rows.transpose(),
+                head.scale,
+                scores,
+            );
+            head.softmax(scores, keys, keys, i0, &mut scratch.sums);
+            let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
+            let block = scratch.block.sized(rows * head_dim);
+            rows_times(scores, rows, values, 1.0, block);
+            // SAFETY: this head's own columns (see `HeadColumns`).
+            unsafe { out.store_normalised(i0, col, head_dim, block, &scratch.sums) };
         }
-        let rows = i1 - i0;
-        scores.clear();
-        scores.resize(rows * keys, 0.0);
-        let key_rows = MatRef::from_row_major_slice(&kh[..keys * head_dim], keys, head_dim);
-        rows_times(
-            &qh[i0 * head_dim..i1 * head_dim],
-            rows,
-            key_rows.transpose(),
-            head.scale,
-            &mut scores,
-        );
-        head.softmax(&mut scores, keys, keys, i0, &mut sums);
-        let values = MatRef::from_row_major_slice(&vh[..keys * head_dim], keys, head_dim);
-        let block = &mut out[i0 * head_dim..i1 * head_dim];
-        rows_times(&scores, rows, values, 1.0, block);
-        normalise(block, head_dim, &sums);
-    }
-    result
+    })
 }
 
 /// One head of one long segment on the AMX kernel with split bf16 operands ([`Products`],
@@ -421,7 +512,7 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head) -> ScratchBuf 
 /// them with (the kernel's rows are independent and its summation order does not depend on
 /// their number), which keeps the traced and serving paths and batching bit-identical as on
 /// faer.
-fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> ScratchBuf {
+fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns) {
     let Head {
         seg, col, head_dim, ..
     } = head;
@@ -446,48 +537,54 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head) -> Scrat
                 .expect(SPLIT_SHAPES)
         })
         .collect();
-    // Both on a cache line, so that the kernel stores its finished tiles straight into them
-    // (and loads the output's back from it when summing over value chunks). Every value a
-    // block reads is written first: the buffers are allocated once, not cleared per block.
-    let mut result = ScratchBuf::default();
-    let out = result.sized(seg.q_len * d);
-    // Scores keep a row stride of all the keys; a block fills the prefix it sees.
-    let mut scores_buf = ScratchBuf::default();
-    let scores_all = scores_buf.sized(QUERY_BLOCK.min(seg.q_len) * lk);
-    let (mut queries, mut staged, mut sums) = (Vec::new(), Vec::new(), Vec::new());
-    for (i0, i1, keys) in head.blocks() {
-        if keys == 0 {
-            continue;
-        }
-        let rows = i1 - i0;
-        queries.clear();
-        for i in i0..i1 {
-            let at = (seg.q_start + i) * q.stride + q.offset + col;
-            queries.extend(q.data[at..at + d].iter().map(|x| x * head.scale));
-        }
-        let scores = &mut scores_all[..rows * lk];
-        matmul_split_columns_on_this_thread(&queries, rows, &all_keys, keys, scores)
-            .expect(SPLIT_SHAPES);
-        head.softmax(scores, lk, keys, i0, &mut sums);
-        let block = &mut out[i0 * d..i1 * d];
-        let visible = &value_chunks[..keys.div_ceil(chunk)];
-        for (c, value_chunk) in visible.iter().enumerate() {
-            let (first, len) = (c * chunk, value_chunk.k());
-            let weights = if len == lk {
-                &scores[..]
-            } else {
-                staged.clear();
-                for row in scores.chunks_exact(lk) {
-                    staged.extend_from_slice(&row[first..first + len]);
-                }
-                &staged[..]
-            };
-            matmul_split_on_this_thread(weights, rows, value_chunk, block, c > 0)
+    with_head_scratch(|scratch| {
+        let HeadScratch {
+            scores,
+            block,
+            queries,
+            sums,
+        } = scratch;
+        for (i0, i1, keys) in head.blocks() {
+            if keys == 0 {
+                // SAFETY: this head's own columns (see `HeadColumns`).
+                unsafe { out.store_zeros(i0, i1, col, d) };
+                continue;
+            }
+            let rows = i1 - i0;
+            queries.resize(rows * d, 0.0);
+            for (i, scaled) in (i0..i1).zip(queries.chunks_exact_mut(d)) {
+                let at = (seg.q_start + i) * q.stride + q.offset + col;
+                fastmath::scaled_into(scaled, &q.data[at..at + d], head.scale);
+            }
+            // Scores keep a row stride of all the keys; a block fills the prefix it sees. Both
+            // buffers start on a cache line, so that the kernel stores its finished tiles
+            // straight into them (and loads the block's back when summing over value chunks);
+            // every value a block reads is written first.
+            let scores = scores.sized(rows * lk);
+            matmul_split_columns_on_this_thread(queries, rows, &all_keys, keys, scores)
                 .expect(SPLIT_SHAPES);
+            head.softmax(scores, lk, keys, i0, sums);
+            let visible = &value_chunks[..keys.div_ceil(chunk)];
+            // The last chunk may reach past the keys this block sees, when its queries do not
+            // sit at the end of the keys (more queries than keys): those weights are zero.
+            let read_to = (visible.len() * chunk).min(lk);
+            if read_to > keys {
+                for row in scores.chunks_exact_mut(lk) {
+                    row[keys..read_to].fill(0.0);
+                }
+            }
+            let block = block.sized(rows * d);
+            for (c, value_chunk) in visible.iter().enumerate() {
+                // The chunk's weights are columns of the scores, read in place.
+                let first = c * chunk;
+                let weights = &scores[first..(rows - 1) * lk + first + value_chunk.k()];
+                matmul_split_strided_on_this_thread(weights, lk, rows, value_chunk, block, c > 0)
+                    .expect(SPLIT_SHAPES);
+            }
+            // SAFETY: this head's own columns (see `HeadColumns`).
+            unsafe { out.store_normalised(i0, col, d, block, sums) };
         }
-        normalise(block, d, &sums);
-    }
-    result
+    })
 }
 
 /// Why the split products cannot fail: [`Products::usable`] lets them run only where AMX does
@@ -534,7 +631,11 @@ mod tests {
     ) -> Vec<f32> {
         let mut out = vec![0.0; lq * d];
         for i in 0..lq {
-            let visible = if causal { lk - lq + i + 1 } else { lk };
+            let visible = if causal {
+                (lk + i + 1).saturating_sub(lq)
+            } else {
+                lk
+            };
             let scores: Vec<f64> = (0..visible)
                 .map(|j| {
                     (0..d)
@@ -606,7 +707,16 @@ mod tests {
                     Products::F32 => 1e-5,
                     Products::SplitBf16 => 1e-4,
                 };
-                for &(lq, causal) in &[(lk, true), (lk, false), (1, true), (3, true)] {
+                // More queries than keys (the first 20 see none) only on the long schedule.
+                let extra: &[(usize, bool)] = if lk > DIRECT_KEYS {
+                    &[(lk + 20, true)]
+                } else {
+                    &[]
+                };
+                for &(lq, causal) in [(lk, true), (lk, false), (1, true), (3, true)]
+                    .iter()
+                    .chain(extra)
+                {
                     let q = data(lq * d, 3);
                     let mask = if causal {
                         AttentionMask::Causal
@@ -632,6 +742,77 @@ mod tests {
                 }
             }
             println!("{products:?}: worst |error| {worst:e}");
+        }
+    }
+
+    #[test]
+    fn heads_fill_exactly_their_own_columns_of_a_reused_output() {
+        // Three heads of a long causal segment whose first 20 queries see no key, written into
+        // an output that still holds the previous layer's values (NaN here): every head's
+        // columns must equal that head computed alone, and the keyless rows must be zero.
+        let (heads, d, lk, lq) = (3, 16, 150, 170);
+        let width = heads * d;
+        let (q, k, v) = (
+            data(lq * width, 5),
+            data(lk * width, 6),
+            data(lk * width, 7),
+        );
+        let view = |x: &[f32], h: usize| -> Vec<f32> {
+            x.chunks_exact(width)
+                .flat_map(|row| row[h * d..(h + 1) * d].iter().copied())
+                .collect()
+        };
+        let seg = Segment {
+            q_start: 0,
+            q_len: lq,
+            k_start: 0,
+            k_len: lk,
+        };
+        for products in every_products() {
+            for mask in [AttentionMask::Causal, AttentionMask::Bidirectional] {
+                let mut out = vec![f32::NAN; lq * width];
+                let rows = |x| RowView {
+                    data: x,
+                    stride: width,
+                    offset: 0,
+                };
+                attention_into(
+                    rows(&q),
+                    rows(&k),
+                    rows(&v),
+                    &[seg],
+                    heads,
+                    d,
+                    mask,
+                    products,
+                    &mut out,
+                );
+                for h in 0..heads {
+                    let (qh, kh, vh) = (view(&q, h), view(&k, h), view(&v, h));
+                    let alone = attention(
+                        plain(&qh, d),
+                        plain(&kh, d),
+                        plain(&vh, d),
+                        &[seg],
+                        1,
+                        d,
+                        mask,
+                        products,
+                    );
+                    let got = view(&out, h);
+                    assert_eq!(
+                        got.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                        alone.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                        "{products:?} {mask:?} head {h}"
+                    );
+                    if mask == AttentionMask::Causal {
+                        assert!(
+                            got[..20 * d].iter().all(|&x| x == 0.0),
+                            "{products:?} head {h}"
+                        );
+                    }
+                }
+            }
         }
     }
 

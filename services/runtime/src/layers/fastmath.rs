@@ -146,6 +146,16 @@ multiversion! {
 }
 
 multiversion! {
+    /// `out = factor · x`, elementwise (attention's queries scaled, its outputs divided by
+    /// their softmax sums).
+    fn scaled_into(out: &mut [f32], x: &[f32], factor: f32) {
+        for (o, &v) in out.iter_mut().zip(x) {
+            *o = v * factor;
+        }
+    }
+}
+
+multiversion! {
     /// `residual += product + bias`, elementwise (a Linear layer's output added to the
     /// residual stream, its bias first).
     fn add_biased_row(residual: &mut [f32], product: &[f32], bias: &[f32]) {
