@@ -1,8 +1,9 @@
 //! Split-bf16 products: near-f32 accuracy from the bf16 units, for products of two activations.
 //!
-//! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix and strided forms. Every f32
-//! operand `x` is taken as `hi + lo` with `hi = bf16(x)` and `lo = bf16(x − hi)`, and the product as
-//! `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16 term dropped, `lo_a·lo_w`, and the rounding
+//! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix and strided
+//! forms. Every f32 operand `x` is taken as `hi + lo` with `hi = bf16(x)` and
+//! `lo = bf16(x − hi)`, and the product as `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16
+//! term dropped, `lo_a·lo_w`, and the rounding
 //! of the `lo` parts leave about 16 of f32's 24 significand bits, 256 times closer to the f32
 //! product than one bf16 product. The three terms are one product over a threefold reduction:
 //! the weight is packed once as `[hi | hi | lo]` and each row of `a` converted as
