@@ -61,9 +61,9 @@ pub enum Products {
     /// split into a bf16 head and a bf16 remainder, three bf16 products in one reduction with
     /// f32 accumulation, about 16 of f32's 24 significand bits. Each head's keys and values are
     /// packed once per layer. Against faer on one layer's attention (`cargo run --release -p
-    /// vla-runtime --example attention_bench`): 1.37× as fast on the ViT's, 1.1× on the LLM's,
-    /// where the causal mask cuts the keys into 64-key chunks. Runs as [`Products::F32`] where
-    /// AMX is missing.
+    /// vla-runtime --example attention_bench`): 1.3–1.4× as fast on the ViT's and on the
+    /// LLM's, where the causal mask cuts the keys into 64-key chunks. Runs as
+    /// [`Products::F32`] where AMX is missing.
     SplitBf16,
 }
 
@@ -440,7 +440,9 @@ impl HeadColumns {
 }
 
 /// Per-thread buffers of the long schedule, reused from head to head and layer to layer: a
-/// fresh zero-filled set per head was 3–4% of a layer's attention (`memset`).
+/// fresh zero-filled set per head was 3–4% of a layer's attention (`memset`). They hold one
+/// query block's scores and outputs (`64 × keys` and `64 × head_dim` values: 140 KiB for the
+/// LLM's 560-token prompt) for as long as the thread lives.
 #[derive(Default)]
 struct HeadScratch {
     scores: ScratchBuf,
