@@ -225,7 +225,6 @@ pub(crate) fn check_lengths(
     k: usize,
 ) -> Result<(), KernelError> {
     let expected_a = m.checked_mul(k).ok_or_else(|| rows_overflow(m, k))?;
-    m.checked_mul(n).ok_or_else(|| rows_overflow(m, n))?;
     if a_len != expected_a {
         return Err(KernelError::ActivationLength {
             m,

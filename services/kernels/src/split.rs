@@ -3,13 +3,12 @@
 //! Owns [`SplitWeight`], [`matmul_split_on_this_thread`] and its column-prefix and strided
 //! forms. Every f32 operand `x` is taken as `hi + lo` with `hi = bf16(x)` and
 //! `lo = bf16(x − hi)`, and the product as `hi_a·hi_w + lo_a·hi_w + hi_a·lo_w`: the one bf16
-//! term dropped, `lo_a·lo_w`, and the rounding
-//! of the `lo` parts leave about 16 of f32's 24 significand bits, 256 times closer to the f32
-//! product than one bf16 product. The three terms are one product over a threefold reduction:
-//! the weight is packed once as `[hi | hi | lo]` and each row of `a` converted as
-//! `[hi | lo | hi]` (each part padded to 32), so a split product costs three bf16 products and
-//! no extra pass. On AMX that is still several times faster than f32 FMAs; attention uses it
-//! for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
+//! term dropped, `lo_a·lo_w`, and the rounding of the `lo` parts leave about 16 of f32's 24
+//! significand bits, 256 times closer to the f32 product than one bf16 product. The three terms
+//! are one product over a threefold reduction: the weight is packed once as `[hi | hi | lo]` and
+//! each row of `a` converted as `[hi | lo | hi]` (each part padded to 32), so a split product
+//! costs three bf16 products and no extra pass. On AMX that is still several times faster than
+//! f32 FMAs; attention uses it for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
 
 use crate::pack::{PackedWeight, Rows, Source, Split, STRIP};
 use crate::{

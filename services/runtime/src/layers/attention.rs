@@ -30,6 +30,8 @@
 //!   `q·kᵀ` and `p·v` run in blocks of 64 query positions, each block against only the keys it
 //!   may see; one block's scores are the only thing materialised.
 
+use std::marker::PhantomData;
+
 use rayon::prelude::*;
 
 use faer::linalg::matmul::matmul;
@@ -358,26 +360,27 @@ impl Head {
 /// block it just computed: gathering whole heads first and copying them into place afterwards
 /// cost a pass over the output, on one thread for the LLM's single prompt (the copy was 8% of
 /// an LLM layer's attention in `attention_bench`).
-#[derive(Clone, Copy)]
-struct HeadColumns {
+struct HeadColumns<'a> {
     rows: *mut f32,
     len: usize,
     width: usize,
+    /// The rows stay borrowed for as long as the heads may write them.
+    _rows: PhantomData<&'a mut [f32]>,
 }
 
-// SAFETY: the pointer is only written through `store_normalised`, whose callers (one task per
-// head) write disjoint columns of rows that the segment's task borrows mutably for the whole
-// parallel region over its heads.
-unsafe impl Send for HeadColumns {}
+// SAFETY: the pointer is only written through `store_row`, whose callers (one task per head)
+// write disjoint columns of the rows, borrowed mutably for the lifetime of `HeadColumns`.
+unsafe impl Send for HeadColumns<'_> {}
 // SAFETY: see `Send`.
-unsafe impl Sync for HeadColumns {}
+unsafe impl Sync for HeadColumns<'_> {}
 
-impl HeadColumns {
-    fn new(rows: &mut [f32], width: usize) -> Self {
+impl<'a> HeadColumns<'a> {
+    fn new(rows: &'a mut [f32], width: usize) -> Self {
         HeadColumns {
             rows: rows.as_mut_ptr(),
             len: rows.len(),
             width,
+            _rows: PhantomData,
         }
     }
 
@@ -468,7 +471,7 @@ fn with_head_scratch<R>(f: impl FnOnce(&mut HeadScratch) -> R) -> R {
 /// of the others: a row's products have the same shapes on the traced and the serving path and
 /// its result depends on its position alone (batching changes nothing either). The products run
 /// on this task's thread: the heads are already spread over the pool.
-fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns) {
+fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns<'_>) {
     let Head {
         seg, col, head_dim, ..
     } = head;
@@ -514,7 +517,7 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColu
 /// them with (the kernel's rows are independent and its summation order does not depend on
 /// their number), which keeps the traced and serving paths and batching bit-identical as on
 /// faer.
-fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns) {
+fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns<'_>) {
     let Head {
         seg, col, head_dim, ..
     } = head;
