@@ -195,13 +195,13 @@ multiversion! {
         for c in &mut chunks {
             for (m, x) in lanes.iter_mut().zip(c.iter_mut()) {
                 *x *= scale;
-                *m = m.max(*x);
+                *m = larger(*m, *x);
             }
         }
-        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut max = lanes_max(lanes);
         for x in chunks.into_remainder() {
             *x *= scale;
-            max = max.max(*x);
+            max = larger(max, *x);
         }
         let inv = 1.0 / exp_shifted_sum(row, max);
         for x in row.iter_mut() {
@@ -219,12 +219,12 @@ multiversion! {
         let mut chunks = row.chunks_exact(L);
         for c in &mut chunks {
             for (m, &x) in lanes.iter_mut().zip(c) {
-                *m = m.max(x);
+                *m = larger(*m, x);
             }
         }
-        let mut max = lanes.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut max = lanes_max(lanes);
         for &x in chunks.remainder() {
-            max = max.max(x);
+            max = larger(max, x);
         }
         exp_shifted_sum(row, max)
     }
@@ -245,11 +245,45 @@ fn exp_shifted_sum(row: &mut [f32], max: f32) -> f32 {
         }
     }
     let mut sum: f32 = sums.iter().sum();
-    for x in chunks.into_remainder() {
-        *x = exp(*x - max);
-        sum += *x;
+    // The tail's exponentials in one padded vector (the causal rows' lengths are anything;
+    // one at a time they were a third of the LLM's softmax), summed in order as before.
+    let tail = chunks.into_remainder();
+    if !tail.is_empty() {
+        let mut padded = [0.0f32; L];
+        padded[..tail.len()].copy_from_slice(tail);
+        for x in padded.iter_mut() {
+            *x = exp(*x - max);
+        }
+        tail.copy_from_slice(&padded[..tail.len()]);
+        for &x in tail.iter() {
+            sum += x;
+        }
     }
     sum
+}
+
+/// `max(m, x)` as one `VMAXPS`: `x` when it is larger, so a NaN `x` is skipped as
+/// [`f32::max`] skips it (the running maximum `m` itself is never NaN: it starts at −∞ and
+/// only takes larger values). `f32::max` also has to handle a NaN `m`, which cost a compare
+/// and a blend per vector and a chain of them per row.
+#[inline(always)]
+fn larger(m: f32, x: f32) -> f32 {
+    if x > m {
+        x
+    } else {
+        m
+    }
+}
+
+/// The largest of 16 running maxima, by halving (a maximum is the same in any order).
+#[inline(always)]
+fn lanes_max(lanes: [f32; 16]) -> f32 {
+    let halves: [f32; 8] = std::array::from_fn(|i| larger(lanes[i], lanes[i + 8]));
+    let quarters: [f32; 4] = std::array::from_fn(|i| larger(halves[i], halves[i + 4]));
+    larger(
+        larger(quarters[0], quarters[2]),
+        larger(quarters[1], quarters[3]),
+    )
 }
 
 multiversion! {
@@ -580,6 +614,51 @@ mod tests {
                 (erf(u) as f64 - libm::erf(u as f64)).abs() < 8e-7,
                 "erf({u})"
             );
+        }
+    }
+
+    /// The plain loops the vector forms must reproduce bit for bit: `f32::max`, one exponential
+    /// at a time, sixteen partial sums and then the tail in order.
+    fn plain_exp_shifted(row: &mut [f32]) -> f32 {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sums = [0.0f32; 16];
+        let whole = row.len() / 16 * 16;
+        for (i, x) in row[..whole].iter_mut().enumerate() {
+            *x = exp(*x - max);
+            sums[i % 16] += *x;
+        }
+        let mut sum: f32 = sums.iter().sum();
+        for x in &mut row[whole..] {
+            *x = exp(*x - max);
+            sum += *x;
+        }
+        sum
+    }
+
+    #[test]
+    fn exp_shifted_rows_of_every_length_are_the_plain_loops_bit_for_bit() {
+        for len in 1..=70 {
+            let row: Vec<f32> = (0..len)
+                .map(|i| ((i * 37 + len) as f32 * 0.61).sin() * 12.0)
+                .collect();
+            let mut with_nan = row.clone();
+            with_nan[len / 2] = f32::NAN;
+            let mut with_zeros = row.clone();
+            with_zeros[0] = -0.0;
+            with_zeros[len - 1] = 0.0;
+            for source in [&row, &with_nan, &with_zeros] {
+                let (mut got, mut want) = (source.clone(), source.clone());
+                let (got_sum, want_sum) = (exp_shifted_row(&mut got), plain_exp_shifted(&mut want));
+                assert_eq!(got_sum.to_bits(), want_sum.to_bits(), "len {len}: sum");
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "len {len}: weights");
+                let (mut scaled, mut plain) = (source.clone(), source.clone());
+                softmax_row(&mut scaled, 0.3);
+                plain.iter_mut().for_each(|x| *x *= 0.3);
+                let inv = 1.0 / plain_exp_shifted(&mut plain);
+                plain.iter_mut().for_each(|x| *x *= inv);
+                assert_eq!(bits(&scaled), bits(&plain), "len {len}: softmax");
+            }
         }
     }
 
