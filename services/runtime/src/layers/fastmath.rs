@@ -245,8 +245,9 @@ fn exp_shifted_sum(row: &mut [f32], max: f32) -> f32 {
         }
     }
     let mut sum: f32 = sums.iter().sum();
-    // The tail's exponentials in one padded vector (the causal rows' lengths are anything;
-    // one at a time they were a third of the LLM's softmax), summed in order as before.
+    // The tail's exponentials in one padded vector, summed in order as before. The LLM's
+    // causal rows have every length: one at a time, the tail took ~30% of the instructions of
+    // an average row's exponentials (7.5 scalar ones beside 17.5 vectors).
     let tail = chunks.into_remainder();
     if !tail.is_empty() {
         let mut padded = [0.0f32; L];
