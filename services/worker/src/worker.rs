@@ -294,13 +294,15 @@ impl<S: Stage> ServeLoop<S> {
                             Answer::ReplyErr(process::error_frame(&ctx.worker_id, err.to_body()))
                         });
                         drop(frame);
+                        // The gauge falls before the reply leaves: a client that scrapes the
+                        // metrics once it holds its answer must not still see its batch.
+                        drop(computing);
                         send(&query, &key, answer);
                     })
                     .await;
                 if let Err(err) = computed {
                     tracing::error!(error = %err, "a batch task died before answering");
                 }
-                drop(computing);
                 drop(slot);
             });
         }
