@@ -10,7 +10,9 @@ prints per-stage and end-to-end times and the peak resident set size.
 
 With `--inputs`/`--check` pointing at a golden set's inputs.safetensors / intermediates.safetensors it
 also checks the fp32 actions against `actions_final` (max |diff| <= 1e-4) and reports the bf16 ones
-against `actions_bf16_autocast`. It is a benchmark tool, not part of the test suite; see README.md.
+against `actions_bf16_autocast`. With `--serve` it loads once and then times one replan per batch
+size read from stdin, so that `vla-mesh bench` can alternate its own replans with these on a shared
+machine. It is a benchmark tool, not part of the test suite; see README.md.
 """
 
 import argparse
@@ -334,6 +336,10 @@ def main():
                     help="also print one 'BENCH_JSON {...}' line per precision and batch (for vla-mesh bench)")
     ap.add_argument("--inputs", help="a golden inputs.safetensors to run instead of synthetic inputs")
     ap.add_argument("--check", help="a golden intermediates.safetensors: compare with actions_final")
+    ap.add_argument("--serve", action="store_true",
+                    help="after the load, read one batch size per line from stdin and answer each with one "
+                         "timed replan as a BENCH_JSON line, until stdin closes (needs --precision fp32 or bf16; "
+                         "vla-mesh bench alternates its own replans with these)")
     args = ap.parse_args()
     stages = tuple(s for s in args.stages.split(",") if s)
     if not stages or any(s not in ("vision", "llm", "flow") for s in stages):
@@ -341,6 +347,8 @@ def main():
     batches = [int(b) for b in args.batches.split(",")] if args.batches else [args.batch]
     if any(b < 1 for b in batches):
         ap.error(f"batch sizes must be at least 1, got {batches}")
+    if args.serve and (args.precision == "both" or args.inputs or args.check):
+        ap.error("--serve runs one precision (fp32 or bf16) on synthetic inputs: no --inputs or --check")
 
     torch.set_num_threads(args.threads)
     c = Config(args.model)
@@ -357,6 +365,10 @@ def main():
 
             with open(meta) as f:
                 args.flow_steps = json.load(f)["sampler"]["num_inference_steps"]
+    if args.serve:
+        print(f"pytorch baseline: torch {torch.__version__}, serving {args.precision} replans, "
+              f"{torch.get_num_threads()} threads, stages {','.join(stages)}, load {load_s:.1f} s", flush=True)
+        return serve(model, c, args, stages)
     results = {}
     for bi, batch in enumerate(batches):
         if args.inputs:
@@ -395,6 +407,30 @@ def main():
                 ok &= d <= tol
                 print(f"check: max|{name} - {key}| = {d:.3e} ({'ok' if d <= tol else 'FAIL'}, limit {tol:g})")
         return 0 if ok else 1
+    return 0
+
+
+def serve(model, c, args, stages):
+    """One timed replan per stdin line (a batch size), each answered by one BENCH_JSON line.
+
+    BENCH_READY first says the load is over, so that the caller's own timings never overlap it.
+    Only the latest batch size's inputs are kept: at batch 16 the images alone are 400 MB."""
+    print("BENCH_READY", flush=True)
+    inp, inp_batch = None, None
+    for line in sys.stdin:
+        word = line.strip()
+        if not word:
+            continue
+        if not word.isdigit() or int(word) < 1:
+            print(f"--serve reads batch sizes of at least 1, one per line; got {word!r}", file=sys.stderr)
+            return 2
+        batch = int(word)
+        if batch != inp_batch:
+            inp, inp_batch = synthetic_inputs(c, batch, args.instruction_tokens), batch
+        _, t = run(model, inp, args.flow_steps, 1, args.precision == "bf16", stages)
+        seq = inp["input_ids"].shape[1] + 1
+        record = dict(t, mode=args.precision, batch=batch, seq=seq, peak_rss_bytes=peak_rss_gib() * (1 << 30))
+        print("BENCH_JSON " + json_dumps(record), flush=True)
     return 0
 
 

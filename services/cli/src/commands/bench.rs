@@ -13,9 +13,12 @@
 //!   Linear on the same kernel. A ratio near 1 says the stage spends its time in the products;
 //!   the gap is attention, norms, activations and data movement. `--no-gemm-baseline` skips it.
 //! - **PyTorch** (Foundry-VLA, `--python PATH`): the eager-PyTorch baseline
-//!   (services/runtime/bench/pytorch_baseline.py) is spawned with that interpreter after the
-//!   Rust runs, once per torch mode (fp32 eager, bf16 autocast), on the same inputs' shapes and
-//!   thread count, and every row is compared with each torch mode (speed-up = torch time / time).
+//!   (services/runtime/bench/pytorch_baseline.py) runs in a process of its own per torch mode
+//!   (fp32 eager, bf16 autocast) on the same inputs' shapes and thread count, and every row is
+//!   compared with each torch mode (speed-up = torch time / time). The mode of the same
+//!   arithmetic as a Rust precision alternates with it round by round (ours, then torch's, for
+//!   each of `--repeats` rounds), and the median and range of those rounds' speed-ups are
+//!   printed too: a shared machine's load changes within minutes.
 //!
 //! FLOPs are counted analytically from the config (2·m·k·n per product, 4·q·k·d per attention
 //! layer as executed, the causal mask included in full because the kernels compute the masked
@@ -49,7 +52,9 @@ pub struct Args {
     /// (bf16 operands, f32 accumulation, on the best kernel or the one VLA_BF16_KERNEL names).
     #[arg(long, value_delimiter = ',', default_value = "f32")]
     precision: Vec<Precision>,
-    /// Timed repetitions per measurement; the fastest is reported.
+    /// Timed rounds per batch size; the fastest is reported. Foundry-VLA runs an untimed
+    /// warm-up round first, and with `--python` follows each round of a precision at once by one
+    /// of the torch mode of the same arithmetic.
     #[arg(long, default_value_t = 2)]
     repeats: usize,
     /// Skip the plain-GEMM baseline (it costs about as long as the products themselves).
@@ -66,7 +71,7 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "vision,llm,flow")]
     stages: Vec<String>,
     /// Foundry-VLA: a Python interpreter with torch, safetensors and pyyaml; runs the PyTorch
-    /// baseline on the same shapes after the Rust runs and prints the speed-ups.
+    /// baseline on the same shapes, alternating with the Rust runs, and prints the speed-ups.
     #[arg(long)]
     python: Option<PathBuf>,
     /// Foundry-VLA: torch modes to run with `--python`: `fp32` (eager) and/or `bf16` (CPU

@@ -1,7 +1,8 @@
 //! The Foundry-VLA benchmark (issues 2 and 6): one replan per batch — vision (ViT, pixel
 //! shuffle, projector), LLM (conditioning from the last k layers at the action token), flow (the
-//! flow-matching sampler) — per precision and batch size, then optionally the eager-PyTorch
-//! baseline on the same shapes ([`super::torch`]), and one table comparing every mode.
+//! flow-matching sampler) — per precision and batch size, optionally alternating with the
+//! eager-PyTorch baseline on the same shapes ([`super::torch`]), and one table comparing every
+//! mode.
 //!
 //! Each precision loads only the stages asked for, once, and runs every batch size; its peak
 //! resident memory is measured from just before its load. Inputs are seeded: random images,
@@ -19,12 +20,12 @@ use vla_runtime::models::foundry_vla::{
 };
 use vla_runtime::noise::gaussian_noise;
 use vla_runtime::weights::WeightFile;
-use vla_runtime::KernelKind;
+use vla_runtime::{KernelKind, Precision};
 
-use super::torch::{self, TorchRun};
+use super::torch::{self, TorchRun, TorchServer};
 use super::{
-    best_of, check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, threads, Args,
-    GemmBaseline, Work,
+    check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, threads, Args, GemmBaseline,
+    Work,
 };
 
 /// The stages, in pipeline order.
@@ -105,6 +106,7 @@ pub(crate) fn stage_work(
 }
 
 /// One mode's measurements at one batch size.
+#[derive(Debug)]
 pub(crate) struct Measured {
     /// `f32 on avx512f`, `bf16 on amx`, `torch fp32`, `torch bf16 autocast`.
     pub label: String,
@@ -142,15 +144,45 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
     let (n, side) = (cfg.images_per_sample, cfg.vit.img_size);
     let seq = demo_prompt(&cfg, n, args.instruction_tokens, 0).len() + 1;
     println!(
-        "vla-mesh bench (Foundry-VLA): {n} images of {side}², prompt {seq} tokens, {} flow steps, stages {}, {} threads, best of {}",
+        "vla-mesh bench (Foundry-VLA): {n} images of {side}², prompt {seq} tokens, {} flow steps, stages {}, {} threads, fastest of {} rounds after an untimed one",
         args.flow_steps,
         args.stages.join(","),
         threads(),
         args.repeats.max(1)
     );
 
+    let torch_modes: &[String] = match args.python {
+        Some(_) => &args.torch_modes,
+        None => &[],
+    };
+    for mode in torch_modes {
+        torch::label(mode)
+            .with_context(|| format!("--torch-modes takes fp32 and/or bf16, got `{mode}`"))?;
+    }
+    let start_torch = |mode: &str| -> Result<TorchServer> {
+        let run = TorchRun {
+            python: args.python.as_deref().context("--python")?,
+            script: args.torch_script.clone(),
+            model: &args.model,
+            mode,
+            flow_steps: args.flow_steps,
+            instruction_tokens: args.instruction_tokens,
+            threads: threads(),
+            stages: &args.stages,
+        };
+        TorchServer::start(&run, seq)
+    };
+
     let mut results: Vec<Measured> = Vec::new();
+    let mut pairs: Vec<Pairing> = Vec::new();
     for &precision in &args.precision {
+        // The torch mode of the same arithmetic runs right after each of this precision's
+        // replans, loaded (in its own process) before this precision's model.
+        let mut torch = torch_modes
+            .iter()
+            .find(|m| *m == torch_mode_of(precision))
+            .map(|m| start_torch(m))
+            .transpose()?;
         // The previous precision's model is dropped: hand its memory back before measuring.
         vla_runtime::alloc::release_free_memory();
         let reset = reset_peak_rss();
@@ -198,45 +230,141 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
             println!("kernels: {}", vla_runtime::kernel_report());
         }
         for &b in &args.batch {
-            let stages_t = replan(args, &cfg, &stages, b)?;
-            let total = stages_t.iter().flatten().sum();
+            let mut fastest = [None; 3];
+            let mut theirs: Option<Measured> = None;
+            let mut speedups = Vec::new();
+            // Untimed: the first replan of a shape pays for allocations on both sides and for
+            // torch's kernel setup (its first bf16 replan took 1.6–1.8× as long as its later
+            // ones here), which is not what a serving process pays per replan.
+            replan(args, &cfg, &stages, b)?;
+            if let Some(torch) = torch.as_mut() {
+                torch.replan(b)?;
+            }
+            for _ in 0..args.repeats.max(1) {
+                let round = replan(args, &cfg, &stages, b)?;
+                for (best, t) in fastest.iter_mut().zip(round) {
+                    *best = t.map(|t| best.map_or(t, |b: f64| b.min(t)));
+                }
+                if let Some(torch) = torch.as_mut() {
+                    let measured = torch.replan(b)?;
+                    let ours = round.iter().flatten().sum::<f64>();
+                    println!(
+                        "  round {}, batch {b}: {label} {:.1} ms, {} {:.1} ms: {:.2}×",
+                        speedups.len() + 1,
+                        ours * 1e3,
+                        measured.label,
+                        measured.total * 1e3,
+                        measured.total / ours
+                    );
+                    speedups.push(measured.total / ours);
+                    theirs = Some(faster(theirs, measured));
+                }
+            }
+            let total = fastest.iter().flatten().sum();
             println!(
                 "{label}, batch {b}: {}total {:.1} ms",
-                stage_line(&stages_t),
+                stage_line(&fastest),
                 total * 1e3
             );
             results.push(Measured {
                 label: label.clone(),
                 batch: b,
-                stages: stages_t,
+                stages: fastest,
                 total,
                 peak_rss: peak_rss_bytes(),
                 kernel,
                 rust: true,
             });
+            if let Some(theirs) = theirs {
+                println!(
+                    "{}, batch {b}: {}total {:.1} ms",
+                    theirs.label,
+                    stage_line(&theirs.stages),
+                    theirs.total * 1e3
+                );
+                pairs.push(Pairing {
+                    ours: label.clone(),
+                    theirs: theirs.label.clone(),
+                    batch: b,
+                    speedups,
+                });
+                results.push(theirs);
+            }
+        }
+        if let Some(torch) = torch {
+            torch.finish()?;
         }
     }
 
-    if let Some(python) = &args.python {
-        for mode in &args.torch_modes {
-            let run = TorchRun {
-                python,
-                script: args.torch_script.clone(),
-                model: &args.model,
-                batches: &args.batch,
-                mode,
-                repeats: args.repeats,
-                flow_steps: args.flow_steps,
-                instruction_tokens: args.instruction_tokens,
-                threads: threads(),
-                stages: &args.stages,
-            };
-            let measured = torch::run(&run, seq)?;
-            results.extend(measured);
+    // Torch modes that no Rust precision alternates with run on their own.
+    for mode in torch_modes
+        .iter()
+        .filter(|m| !args.precision.iter().any(|&p| torch_mode_of(p) == *m))
+    {
+        let mut torch = start_torch(mode)?;
+        for &b in &args.batch {
+            let mut theirs = None;
+            torch.replan(b)?; // untimed, as above
+            for _ in 0..args.repeats.max(1) {
+                theirs = Some(faster(theirs, torch.replan(b)?));
+            }
+            results.extend(theirs);
         }
+        torch.finish()?;
     }
     print_table(args, &cfg, seq, &results)?;
+    print_pairings(&pairs);
     Ok(ExitCode::SUCCESS)
+}
+
+/// The torch mode with the same arithmetic as `precision`.
+fn torch_mode_of(precision: Precision) -> &'static str {
+    match precision {
+        Precision::F32 => "fp32",
+        Precision::Bf16 => "bf16",
+    }
+}
+
+/// The faster of two runs of one mode, by total.
+fn faster(best: Option<Measured>, run: Measured) -> Measured {
+    match best {
+        Some(best) if best.total <= run.total => best,
+        _ => run,
+    }
+}
+
+/// The speed-ups of one Rust mode over the torch mode that ran right after each of its replans.
+struct Pairing {
+    ours: String,
+    theirs: String,
+    batch: usize,
+    /// Torch's total / ours, round by round.
+    speedups: Vec<f64>,
+}
+
+/// One line per pairing: the median speed-up of the alternating rounds and their range. A round's
+/// two runs saw about the same load, so their ratio is steadier than the ratio of the table's two
+/// fastest runs, which may come from different rounds.
+fn print_pairings(pairs: &[Pairing]) {
+    if pairs.is_empty() {
+        return;
+    }
+    println!("Alternating rounds (each of our replans followed at once by torch's of the same arithmetic):");
+    for p in pairs {
+        let mut s = p.speedups.clone();
+        s.sort_by(f64::total_cmp);
+        let n = s.len();
+        let median = (s[(n - 1) / 2] + s[n / 2]) / 2.0;
+        println!(
+            "  {} against {}, batch {}: {:.2}× median of {n} rounds ({:.2}–{:.2}×)",
+            p.ours,
+            p.theirs,
+            p.batch,
+            median,
+            s[0],
+            s[n - 1]
+        );
+    }
 }
 
 fn stage_line(stages: &[Option<f64>; 3]) -> String {
@@ -247,7 +375,7 @@ fn stage_line(stages: &[Option<f64>; 3]) -> String {
         .collect()
 }
 
-/// Times each asked-for stage at batch `b` (fastest of `repeats`).
+/// Times one replan at batch `b`, each asked-for stage once.
 fn replan(
     args: &Args,
     cfg: &FoundryVlaConfig,
@@ -272,14 +400,14 @@ fn replan(
             })
             .collect();
         let mut failed = None;
-        let t = best_of(args.repeats, || match vision.forward(&images, None) {
+        let t = timed(|| match vision.forward(&images, None) {
             Ok(out) => tokens = out,
             Err(e) => failed = Some(e),
         });
         if let Some(e) = failed {
             return Err(e).context("vision stage");
         }
-        times[0] = Some(t.as_secs_f64());
+        times[0] = Some(t);
     }
     let cd = cfg.cond_dim();
     let mut cond = gaussian_noise(8, b * cd);
@@ -301,14 +429,14 @@ fn replan(
             })
             .collect();
         let mut failed = None;
-        let t = best_of(args.repeats, || match llm.forward(&inputs, None) {
+        let t = timed(|| match llm.forward(&inputs, None) {
             Ok(out) => cond = out,
             Err(e) => failed = Some(e),
         });
         if let Some(e) = failed {
             return Err(e).context("llm stage");
         }
-        times[1] = Some(t.as_secs_f64());
+        times[1] = Some(t);
     }
     if let Some(head) = &stages.head {
         let (t_len, a) = (cfg.horizon(), cfg.action_dim);
@@ -328,7 +456,7 @@ fn replan(
             })
             .collect();
         let mut failed = None;
-        let t = best_of(args.repeats, || {
+        let t = timed(|| {
             if let Err(e) = head.sample(&flows, args.flow_steps, None) {
                 failed = Some(e);
             }
@@ -336,9 +464,16 @@ fn replan(
         if let Some(e) = failed {
             return Err(e).context("flow stage");
         }
-        times[2] = Some(t.as_secs_f64());
+        times[2] = Some(t);
     }
     Ok(times)
+}
+
+/// Seconds `f` takes.
+fn timed(f: impl FnOnce()) -> f64 {
+    let start = Instant::now();
+    f();
+    start.elapsed().as_secs_f64()
 }
 
 /// Per batch size, per stage and end to end: every mode's time, rate and speed-ups.
