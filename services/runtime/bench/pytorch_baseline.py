@@ -414,7 +414,7 @@ def serve(model, c, args, stages):
     """One timed replan per stdin line (a batch size), each answered by one BENCH_JSON line.
 
     BENCH_READY first says the load is over, so that the caller's own timings never overlap it.
-    Only the latest batch size's inputs are kept: at batch 16 the images alone are 400 MB."""
+    Only the latest batch size's inputs are kept: at batch 16 the images alone are 77 MB."""
     print("BENCH_READY", flush=True)
     inp, inp_batch = None, None
     for line in sys.stdin:
