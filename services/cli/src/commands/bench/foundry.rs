@@ -155,9 +155,9 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
         Some(_) => &args.torch_modes,
         None => &[],
     };
+    // Checked before any model is loaded.
     for mode in torch_modes {
-        torch::label(mode)
-            .with_context(|| format!("--torch-modes takes fp32 and/or bf16, got `{mode}`"))?;
+        torch::label(mode)?;
     }
     let start_torch = |mode: &str| -> Result<TorchServer> {
         let run = TorchRun {

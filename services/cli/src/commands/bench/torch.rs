@@ -35,12 +35,12 @@ fn default_script() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("services/runtime/bench/pytorch_baseline.py")
 }
 
-/// The row label of a torch mode, or `None` for a mode the script does not have.
-pub(crate) fn label(mode: &str) -> Option<&'static str> {
+/// The row label of a torch mode; an error for a mode the script does not have.
+pub(crate) fn label(mode: &str) -> Result<&'static str> {
     match mode {
-        "fp32" => Some("torch fp32"),
-        "bf16" => Some("torch bf16 autocast"),
-        _ => None,
+        "fp32" => Ok("torch fp32"),
+        "bf16" => Ok("torch bf16 autocast"),
+        _ => bail!("--torch-modes takes fp32 and/or bf16, got `{mode}`"),
     }
 }
 
@@ -59,8 +59,7 @@ pub(crate) struct TorchServer {
 impl TorchServer {
     /// Starts the script for `run.mode`; it loads the model before it answers the first replan.
     pub(crate) fn start(run: &TorchRun, seq: usize) -> Result<Self> {
-        let label = label(run.mode)
-            .with_context(|| format!("--torch-modes takes fp32 and/or bf16, got `{}`", run.mode))?;
+        let label = label(run.mode)?;
         let script = run.script.clone().unwrap_or_else(default_script);
         anyhow::ensure!(
             script.is_file(),
