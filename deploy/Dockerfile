@@ -9,6 +9,8 @@ FROM rust:1.89-bookworm AS build
 WORKDIR /src
 # Only what the binary is built from: no target/, no tests, no local model folders.
 COPY Cargo.toml Cargo.lock ./
+# Build-time settings of zenoh (SO_LINGER 0 on its TCP links; see the file).
+COPY .cargo .cargo
 COPY protocol protocol
 COPY services services
 RUN cargo build --release --locked --bin vla-mesh

@@ -19,7 +19,7 @@
 //! - when the llm host's link dies, the router sees both LLM replicas gone within a few seconds
 //!   (`/readyz` 503, `vla_router_stage_live_replicas{stage="llm"} 0`), requests caught on the dead
 //!   link are answered `unavailable` once the lease runs out and later ones at once, never
-//!   after their deadline;
+//!   after their deadline, and the hub keeps forwarding while it closes the dead links;
 //! - when the link returns, the same processes (same pids, none restarted) serve again:
 //!   replicas back, `/readyz` 200, exact actions.
 //!
@@ -390,6 +390,24 @@ fn metric_values(body: &str, name: &str, label: &str) -> Vec<f64> {
         .collect()
 }
 
+/// The names of `pid`'s threads that are inside close(2) at this moment (from
+/// `/proc/<pid>/task/<tid>/syscall`, whose first field is the syscall number).
+fn threads_in_close(pid: u32) -> Vec<String> {
+    let close = libc::SYS_close.to_string();
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap_or_else(|e| panic!("listing the threads of pid {pid}: {e}"));
+    tasks
+        .filter_map(|task| {
+            let dir = task.ok()?.path();
+            let syscall = std::fs::read_to_string(dir.join("syscall")).ok()?;
+            (syscall.split_whitespace().next() == Some(close.as_str())).then(|| {
+                let name = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+                format!("{} ({})", name.trim(), dir.display())
+            })
+        })
+        .collect()
+}
+
 #[test]
 fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without_restarts() {
     if !lab_possible() {
@@ -517,8 +535,18 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
         "the router counted {counted} unavailable replies, sent {}",
         caught.len() + later.len()
     );
-    // Keep the link down past the workers' own lease, so they lose their sessions too.
-    std::thread::sleep(Duration::from_millis(LEASE_MS + 1000));
+    // Keep the link down past the workers' own lease, so they lose their sessions too. The hub
+    // has closed both dead links by now; none of its threads may still be stuck closing one.
+    let zenohd = mesh.lab.proc("zenohd").child.id();
+    let watch_until = Instant::now() + Duration::from_millis(LEASE_MS + 1000);
+    while Instant::now() < watch_until {
+        let stuck = threads_in_close(zenohd);
+        assert!(
+            stuck.is_empty(),
+            "hub zenohd threads blocked in close(2) while the llm link is down: {stuck:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let outage = cut.elapsed();
 
     // 3. Plug it back: the same processes serve again.

@@ -5,7 +5,9 @@
 //! storage manager) takes far longer than CI allows, so this subcommand runs the same zenoh
 //! crate the rest of the mesh links, in router mode, and nothing else: no plugins, no REST, no
 //! storage. It is the router of the multi-host tests (`tests/multihost.rs`) and of any
-//! deployment that wants a zenohd without building one.
+//! deployment that wants a zenohd without building one. It also differs in one build setting:
+//! zenoh's TCP links close without lingering (`.cargo/config.toml`), so the links of a machine
+//! that dropped off the network do not hold the router's RX threads for 10 s.
 //!
 //! In: a zenohd-style JSON5 config (`--config`, read with [`zenoh::Config::from_file`], so every
 //! key of zenoh's `DEFAULT_CONFIG.json5` applies: leases, keep-alives, connect retries, ...) and
