@@ -536,15 +536,22 @@ fn an_llm_host_cut_off_is_detected_answered_unavailable_and_served_again_without
         caught.len() + later.len()
     );
     // Keep the link down past the workers' own lease, so they lose their sessions too. The hub
-    // has closed both dead links by now; none of its threads may still be stuck closing one.
+    // has closed both dead links by now; none of its threads may be stuck closing one (a thread
+    // seen inside close(2) twice, 100 ms apart: an ordinary close takes microseconds).
     let zenohd = mesh.lab.proc("zenohd").child.id();
     let watch_until = Instant::now() + Duration::from_millis(LEASE_MS + 1000);
+    let mut closing = Vec::new();
     while Instant::now() < watch_until {
-        let stuck = threads_in_close(zenohd);
+        let now_closing = threads_in_close(zenohd);
+        let stuck: Vec<&String> = now_closing
+            .iter()
+            .filter(|t| closing.contains(*t))
+            .collect();
         assert!(
             stuck.is_empty(),
             "hub zenohd threads blocked in close(2) while the llm link is down: {stuck:?}"
         );
+        closing = now_closing;
         std::thread::sleep(Duration::from_millis(100));
     }
     let outage = cut.elapsed();
