@@ -95,13 +95,16 @@ struct StageReplicas {
 }
 
 impl StageReplicas {
-    fn publish(&self) {
-        let n = self.replicas.len();
-        // The gauge before the count, so whoever wakes on the count reads the same number.
+    /// Mirrors the replica count into the live gauge.
+    fn set_gauge(&self) {
         if let Some(gauge) = &self.live {
-            gauge.set(i64::try_from(n).unwrap_or(i64::MAX));
+            gauge.set(i64::try_from(self.replicas.len()).unwrap_or(i64::MAX));
         }
-        self.count.send_replace(n);
+    }
+
+    /// Tells the count's watchers and the stage's batcher about a change.
+    fn signal(&self) {
+        self.count.send_replace(self.replicas.len());
         self.wake.notify_one();
     }
 }
@@ -115,12 +118,35 @@ struct State {
 }
 
 impl State {
-    /// Recomputes readiness (every served stage has a replica) after a change.
-    fn publish_ready(&self, ready: &watch::Sender<bool>) {
-        let now = !self.stages.is_empty() && self.stages.values().all(|s| !s.replicas.is_empty());
-        ready.send_if_modified(|r| std::mem::replace(r, now) != now);
+    /// Whether every served (model, stage) has at least one live replica.
+    fn ready(&self) -> bool {
+        !self.stages.is_empty() && self.stages.values().all(|s| !s.replicas.is_empty())
+    }
+
+    /// Publishes a change to stage `changed`'s replicas: every gauge first (its live count,
+    /// then readiness), then every signal (readiness, a removed replica's `gone`, the count).
+    /// Whoever wakes on any of them reads metrics and state that already agree with what woke
+    /// it.
+    fn publish(
+        &self,
+        changed: &StageKey,
+        ready: &watch::Sender<bool>,
+        gone: Option<&watch::Sender<bool>>,
+    ) {
+        let stage = self.stages.get(changed);
+        if let Some(stage) = stage {
+            stage.set_gauge();
+        }
+        let now = self.ready();
         if let Some(gauge) = &self.ready_gauge {
             gauge.set(i64::from(now));
+        }
+        ready.send_if_modified(|r| std::mem::replace(r, now) != now);
+        if let Some(gone) = gone {
+            gone.send_replace(true);
+        }
+        if let Some(stage) = stage {
+            stage.signal();
         }
     }
 }
@@ -192,8 +218,8 @@ impl ReplicaSet {
     /// Mirrors readiness into `gauge` (1 ready, 0 not) from now on.
     pub(crate) fn track_ready(&self, gauge: IntGauge) {
         let mut state = self.lock();
+        gauge.set(i64::from(state.ready()));
         state.ready_gauge = Some(gauge);
-        state.publish_ready(&self.ready);
     }
 
     /// Whether every served (model, stage) has at least one live replica.
@@ -258,11 +284,7 @@ impl ReplicaSet {
             gone: watch::Sender::new(false),
         });
         state.next_id += 1;
-        // Readiness first, so whoever wakes on the count sees readiness already updated.
-        state.publish_ready(&self.ready);
-        if let Some(stage) = state.stages.get(&skey) {
-            stage.publish();
-        }
+        state.publish(&skey, &self.ready, None);
         true
     }
 
@@ -284,12 +306,7 @@ impl ReplicaSet {
             worker = %replica.token.worker_id,
             in_flight = replica.load.batches, "replica down"
         );
-        // Readiness first, so whoever wakes on the count or the lease sees it already updated.
-        state.publish_ready(&self.ready);
-        replica.gone.send_replace(true);
-        if let Some(stage) = state.stages.get(&skey) {
-            stage.publish();
-        }
+        state.publish(&skey, &self.ready, Some(&replica.gone));
         true
     }
 
