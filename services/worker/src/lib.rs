@@ -51,9 +51,15 @@
 //!
 //! [`WorkerConfig::capacity`] is how many batches compute at once (default 1);
 //! [`WorkerConfig::queue_depth`] how many more may wait in the worker's own bounded queue (default
-//! 8) before new ones are answered `overloaded`; [`WorkerConfig::max_batch`] the most items one
+//! 16) before new ones are answered `overloaded`; [`WorkerConfig::max_batch`] the most items one
 //! batch may hold. The liveliness token's and `WorkerInfo`'s `capacity` field is, as the protocol
 //! defines it, the most items per batch: that is `max_batch`, not `capacity`.
+//!
+//! A router keeps at most the token's capacity in items outstanding at a replica, which under
+//! light batching is that many one-item batches. The default queue holds them all, so one router
+//! never meets `overloaded` from a worker it has room on. (With a queue of 8 it did: after an LLM
+//! replica died, its survivor refused the router's ninth one-item batch.) A smaller
+//! `capacity + queue_depth` than `max_batch` is allowed, and logged at start.
 //!
 //! # Modules
 //!
@@ -97,10 +103,11 @@ pub use worker::WorkerHandle;
 pub const DEFAULT_FLEET: &str = "default";
 /// Default number of batches computing at once.
 pub const DEFAULT_CAPACITY: u32 = 1;
-/// Default number of batches waiting in the worker's queue.
-pub const DEFAULT_QUEUE_DEPTH: usize = 8;
 /// Default most items per batch.
 pub const DEFAULT_MAX_BATCH: usize = 16;
+/// Default number of batches waiting in the worker's queue: as many as one router can have
+/// outstanding here (see "Capacity, queue and batch size" above).
+pub const DEFAULT_QUEUE_DEPTH: usize = DEFAULT_MAX_BATCH;
 /// Default flow-matching sampler steps (flow stage).
 pub const DEFAULT_FLOW_STEPS: usize = 8;
 
@@ -137,7 +144,7 @@ pub struct WorkerConfig {
 
 impl WorkerConfig {
     /// A config with every default: fleet `default`, model id from the folder name, a fresh
-    /// worker id, capacity 1, queue depth 8, max batch 16, 8 flow steps, default limits.
+    /// worker id, capacity 1, queue depth 16, max batch 16, 8 flow steps, default limits.
     pub fn new(stage: Stage, model_dir: impl Into<PathBuf>) -> Self {
         let model_dir = model_dir.into();
         WorkerConfig {
@@ -472,7 +479,7 @@ mod tests {
         let config = WorkerConfig::new(Stage::Flow, "/models/foundry-1.7b");
         assert_eq!(config.fleet, "default");
         assert_eq!(config.model_id, "foundry-1.7b");
-        assert_eq!((config.capacity, config.queue_depth), (1, 8));
+        assert_eq!((config.capacity, config.queue_depth), (1, 16));
         assert_eq!((config.max_batch, config.flow_steps), (16, 8));
         let prefix = format!("flow-{}-", std::process::id());
         assert!(

@@ -155,6 +155,16 @@ pub(crate) async fn start<S: Stage>(
         stage.describe()
     );
 
+    if config.capacity as usize + config.queue_depth < config.max_batch {
+        tracing::warn!(
+            stage = %S::KIND,
+            capacity = config.capacity,
+            queue_depth = config.queue_depth,
+            max_batch = config.max_batch,
+            "a router may send up to max_batch one-item batches here; those beyond capacity + \
+             queue_depth will be answered overloaded"
+        );
+    }
     let worker_id = config.worker_id.clone();
     let overloaded = process::error_frame(
         &worker_id,

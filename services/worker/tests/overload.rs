@@ -1,6 +1,7 @@
 //! Backpressure and shutdown: with one batch computing and a queue of one, a burst of batches is
 //! answered `overloaded` at once instead of waiting, every query still gets exactly one answer,
-//! and the worker serves normally afterwards; on shutdown a computing batch is finished and a
+//! and the worker serves normally afterwards; the default queue holds as many one-item batches
+//! as one router may send; on shutdown a computing batch is finished and a
 //! queued one is answered `unavailable`, and none is left without an answer.
 
 mod common;
@@ -104,6 +105,48 @@ async fn a_full_queue_answers_overloaded_at_once() {
 
     let after = query(&client, &key, frame(2)).await.reply().0;
     assert!(after.items.iter().all(|i| i.error.is_none()));
+    worker.stop().await.expect("clean stop");
+    within("close the client", client.close()).await.unwrap();
+    within("close the server", server.close()).await.unwrap();
+}
+
+/// A router keeps at most the token's capacity (`max_batch`) in items outstanding at a replica:
+/// under light batching, that many one-item batches at once. The default queue holds them all.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_default_queue_holds_every_batch_one_router_may_have_outstanding() {
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
+    let cfg = FoundryVlaConfig::from_dir(&dir).unwrap();
+    let (server, client) = session_pair().await;
+    let mut config = config("router-sized", Stage::Flow, &dir);
+    // Slow enough that the whole burst arrives while the first batch computes.
+    config.flow_steps = 250;
+    let most = config.max_batch;
+    let worker = spawn_worker(&server, &client, config).await;
+    assert_eq!(worker.token.capacity as usize, most);
+    let key = stage_key(&worker);
+    let model = worker.token.model.clone();
+    let mut tasks = tokio::task::JoinSet::new();
+    for batch in 0..most as u64 {
+        let frame = request(batch, &model, Stage::Flow, vec![flow_item(&cfg, batch)]);
+        let (client, key) = (client.clone(), key.clone());
+        tasks.spawn(async move { query(&client, &key, frame).await });
+    }
+    let mut refused = Vec::new();
+    while let Some(joined) = within("a reply", tasks.join_next()).await {
+        match joined.expect("query task") {
+            Answer::Reply(reply, _) => {
+                assert!(reply.items.iter().all(|i| i.error.is_none()), "{reply:?}")
+            }
+            Answer::Refused(err) => refused.push(err.message),
+        }
+    }
+    assert!(
+        refused.is_empty(),
+        "{} of {most} one-item batches refused: {refused:?}",
+        refused.len()
+    );
     worker.stop().await.expect("clean stop");
     within("close the client", client.close()).await.unwrap();
     within("close the server", server.close()).await.unwrap();
