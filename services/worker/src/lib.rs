@@ -58,7 +58,7 @@
 //! A router keeps at most the token's capacity in items outstanding at a replica, which under
 //! light batching is that many one-item batches. The default queue holds them all, so one router
 //! never meets `overloaded` from a worker it has room on. (With a queue of 8 it did: after an LLM
-//! replica died, its survivor refused the router's ninth one-item batch.) A smaller
+//! replica died, its survivor answered the router's extra one-item batches `overloaded`.) A smaller
 //! `capacity + queue_depth` than `max_batch` is allowed, and logged at start.
 //!
 //! # Modules
