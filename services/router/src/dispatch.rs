@@ -18,7 +18,13 @@
 //! - the latest deadline (every item has been answered `deadline_exceeded` by then);
 //! - router shutdown.
 //!
-//! A failed attempt (vanished, no reply, an error reply, an undecodable or mismatched reply) is
+//! A worker that answers `overloaded` computed nothing: its own queue was full, usually with other
+//! routers' batches. That replica rests ([`crate::replicas::ReplicaSet::refused`]) and the batch
+//! goes back to the head of the stage queue without using up an attempt, to be sent wherever
+//! there is room first; it waits there like any queued item, until its deadline. The robot sees
+//! `overloaded` only from this router's own full queue, which is the back-pressure it can act on.
+//!
+//! Any other failed attempt (vanished, no reply, an error reply, an undecodable or mismatched reply) is
 //! retried on a replica the batch has not tried, if one holds the whole batch, while attempts
 //! remain (`max_attempts`) and some item's deadline has not passed. When only smaller replicas
 //! remain, the items go back to the head of the stage queue to be re-batched. Otherwise every
@@ -48,7 +54,7 @@ use zenoh::Session;
 
 use crate::admission::Queued;
 use crate::batcher::{answer_expired, unavailable, Pending, StageContext, StageDone, StageResult};
-use crate::replicas::{Lease, RetryOutcome};
+use crate::replicas::{Lease, ReplicaId, RetryOutcome};
 
 /// Grace added to a batch query's Zenoh timeout beyond the latest deadline, so the router's own
 /// deadline timer (which knows which items are still waiting) always fires first.
@@ -175,20 +181,36 @@ pub(crate) async fn run_batch(
         ctx.metrics.batch_ended(replied.then(|| sent_at.elapsed()));
         let failure = match result {
             Ok((reply, per_item)) => {
+                lease.computed();
                 deliver(&ctx, batch, reply, per_item, sent_at);
                 return;
             }
             Err(failure) => failure,
         };
         let worker = lease.worker_id().to_owned();
-        tracing::warn!(
-            model = %ctx.model, %stage, %worker, items = batch.len(), attempt = attempts,
-            failure = ?failure, "batch attempt failed"
-        );
+        let refused =
+            matches!(&failure, Failure::Worker(body) if body.code == ErrorCode::Overloaded);
+        if refused {
+            // Routine while several routers share a worker; warning each time would flood the log.
+            tracing::debug!(
+                model = %ctx.model, %stage, %worker, items = batch.len(),
+                "worker refused the batch as overloaded; requeued"
+            );
+        } else {
+            tracing::warn!(
+                model = %ctx.model, %stage, %worker, items = batch.len(), attempt = attempts,
+                failure = ?failure, "batch attempt failed"
+            );
+        }
         ctx.metrics.batch_failed();
         // Release the failed replica's load before choosing the next one.
+        let replica = lease.replica();
         drop(lease);
         if !keep_live(&mut batch, stage) {
+            return;
+        }
+        if refused {
+            requeue_refused(&ctx, replica, batch, attempts - 1);
             return;
         }
         if !failure.retryable() || attempts >= d.max_attempts {
@@ -221,6 +243,29 @@ pub(crate) async fn run_batch(
             }
         }
     }
+}
+
+/// Puts a batch that `replica` refused as overloaded back at the head of the queue, its items
+/// keeping `attempts`, and rests the replica; the batcher is woken when the rest is over, as
+/// nothing else may happen at that replica meanwhile.
+fn requeue_refused(
+    ctx: &StageContext,
+    replica: ReplicaId,
+    mut batch: Vec<Queued<Pending>>,
+    attempts: u32,
+) {
+    if let Some(rest) = ctx.replicas.refused(&ctx.model, ctx.stage(), replica) {
+        let wake = Arc::clone(&ctx.wake);
+        tokio::spawn(async move {
+            tokio::time::sleep(rest).await;
+            wake.notify_one();
+        });
+    }
+    ctx.metrics.batch_retried();
+    for q in &mut batch {
+        q.item.attempts = attempts;
+    }
+    ctx.queue.requeue_front(batch);
 }
 
 /// Drops items nobody waits for and answers those past their deadline; false when none is left.

@@ -46,6 +46,9 @@
 //! - A full queue answers `overloaded` immediately; that includes a later stage's queue, which can
 //!   refuse a request that already passed earlier stages (each stage's queue is bounded on its
 //!   own).
+//! - A worker's own `overloaded` (its queue is full, typically with other routers' batches) is not
+//!   passed on: the batch goes back to the head of the stage queue and that replica rests for a
+//!   few milliseconds, doubling while it keeps refusing, until a batch there returns.
 //! - Noise: a request with neither a `noise` tensor nor a `noise_seed` gets a fresh random seed;
 //!   the flow stage's items always carry the seed. VAT draws no noise and gets none.
 //! - VAT tasks: an `instruction` is resolved to its id by the router (exact match in the

@@ -22,9 +22,17 @@
 //! the one longest unchosen, so idle replicas take turns. A retry ignores room (the batch is
 //! formed and its deadline running) but needs a replica that has not failed it yet and whose
 //! capacity holds the whole batch.
+//!
+//! A worker's queue can be full although this router's count says there is room: other routers
+//! send to it too. A replica that refuses a batch as `overloaded` therefore *rests*
+//! ([`ReplicaSet::refused`]): it counts as full until one of this router's batches there returns
+//! (its queue just moved) or the rest runs out, which doubles with every refusal in a row (from
+//! [`FIRST_REST`] to [`LONGEST_REST`]) and starts over once the replica computes a batch. Without
+//! the rest the refused batch would go straight back to the same full queue.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use prometheus::IntGauge;
 use tokio::sync::{watch, Notify};
@@ -47,6 +55,8 @@ pub struct ReplicaLoad {
     pub batches: usize,
     /// When it was last chosen (a counter; lower is longer ago).
     pub last_chosen: u64,
+    /// Resting after refusing a batch as overloaded: no room, whatever the counts say.
+    pub resting: bool,
 }
 
 /// What a choice must respect.
@@ -67,7 +77,7 @@ pub fn choose(replicas: &[ReplicaLoad], rules: ChoiceRules<'_>) -> Option<usize>
         .enumerate()
         .filter(|(_, r)| !rules.exclude.contains(&r.id))
         .filter(|(_, r)| r.capacity >= rules.min_capacity)
-        .filter(|(_, r)| !rules.need_room || r.outstanding < r.capacity)
+        .filter(|(_, r)| !rules.need_room || (r.outstanding < r.capacity && !r.resting))
         .min_by_key(|(_, r)| (r.outstanding, r.batches, r.last_chosen))
         .map(|(i, _)| i)
 }
@@ -79,12 +89,40 @@ struct StageKey {
     stage: Stage,
 }
 
+/// The first rest of a replica that refused a batch as overloaded.
+pub const FIRST_REST: Duration = Duration::from_millis(5);
+/// The longest: a worker's queue moves at least once per batch it computes, and the slowest stage
+/// of the 1.7B model computes a batch in about a second on a CPU.
+pub const LONGEST_REST: Duration = Duration::from_millis(320);
+
 struct Replica {
+    /// Its counts; `load.resting` is derived from `resting_until` whenever loads are read.
     load: ReplicaLoad,
     token: WorkerToken,
     liveliness_key: String,
     stage_key: String,
     gone: watch::Sender<bool>,
+    /// Resting until then (see the module docs).
+    resting_until: Option<Instant>,
+    /// The rest the next refusal starts.
+    next_rest: Duration,
+}
+
+impl Replica {
+    /// Its load as the choice sees it at `now`.
+    fn load_at(&self, now: Instant) -> ReplicaLoad {
+        ReplicaLoad {
+            resting: self.resting_until.is_some_and(|until| now < until),
+            ..self.load
+        }
+    }
+}
+
+impl StageReplicas {
+    /// The loads of all replicas at `now`, in replica order.
+    fn loads(&self, now: Instant) -> Vec<ReplicaLoad> {
+        self.replicas.iter().map(|r| r.load_at(now)).collect()
+    }
 }
 
 struct StageReplicas {
@@ -277,11 +315,14 @@ impl ReplicaSet {
                 outstanding: 0,
                 batches: 0,
                 last_chosen: 0,
+                resting: false,
             },
             token,
             liveliness_key: key.to_owned(),
             stage_key,
             gone: watch::Sender::new(false),
+            resting_until: None,
+            next_rest: FIRST_REST,
         });
         state.next_id += 1;
         state.publish(&skey, &self.ready, None);
@@ -336,7 +377,7 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return None;
         }
-        let loads: Vec<ReplicaLoad> = stages.replicas.iter().map(|r| r.load).collect();
+        let loads = stages.loads(Instant::now());
         let rules = ChoiceRules {
             need_room: true,
             min_capacity: 1,
@@ -362,7 +403,7 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return LeaseOutcome::NoReplicas;
         }
-        let loads: Vec<ReplicaLoad> = stages.replicas.iter().map(|r| r.load).collect();
+        let loads = stages.loads(Instant::now());
         let rules = ChoiceRules {
             need_room: true,
             min_capacity: 1,
@@ -394,7 +435,7 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return RetryOutcome::NoReplicas;
         }
-        let loads: Vec<ReplicaLoad> = stages.replicas.iter().map(|r| r.load).collect();
+        let loads = stages.loads(Instant::now());
         let rules = ChoiceRules {
             need_room: false,
             min_capacity: items,
@@ -424,6 +465,7 @@ impl ReplicaSet {
             set: Arc::clone(self),
             key: skey,
             id: replica.load.id,
+            computed: false,
             items,
             capacity: replica.load.capacity,
             worker_id: replica.token.worker_id.clone(),
@@ -432,7 +474,16 @@ impl ReplicaSet {
         }
     }
 
-    fn release(&self, skey: &StageKey, id: ReplicaId, items: usize, batches: usize) {
+    /// Gives back `items` items and `batches` batches of a lease; a returning batch ends the
+    /// replica's rest, and one it computed also resets the length of the next.
+    fn release(
+        &self,
+        skey: &StageKey,
+        id: ReplicaId,
+        items: usize,
+        batches: usize,
+        computed: bool,
+    ) {
         let mut state = self.lock();
         let Some(stage) = state.stages.get_mut(skey) else {
             return;
@@ -440,8 +491,32 @@ impl ReplicaSet {
         if let Some(replica) = stage.replicas.iter_mut().find(|r| r.load.id == id) {
             replica.load.outstanding = replica.load.outstanding.saturating_sub(items);
             replica.load.batches = replica.load.batches.saturating_sub(batches);
+            if batches > 0 {
+                replica.resting_until = None;
+            }
+            if computed {
+                replica.next_rest = FIRST_REST;
+            }
         }
         stage.wake.notify_one();
+    }
+
+    /// Records that replica `id` of (model, stage) refused a batch as overloaded: it rests, and
+    /// the rest after its next refusal is twice as long (up to [`LONGEST_REST`]). Returns how
+    /// long it rests, after which the stage's batcher must look again (nothing else wakes it
+    /// when no batch of this router is at that replica); `None` if the replica is gone.
+    pub fn refused(&self, model: &str, stage: Stage, id: ReplicaId) -> Option<Duration> {
+        let mut state = self.lock();
+        let replica = state
+            .stages
+            .get_mut(&key(model, stage))?
+            .replicas
+            .iter_mut()
+            .find(|r| r.load.id == id)?;
+        let rest = replica.next_rest;
+        replica.resting_until = Some(Instant::now() + rest);
+        replica.next_rest = (rest * 2).min(LONGEST_REST);
+        Some(rest)
     }
 
     /// The loads of (model, stage)'s replicas, for tests and diagnostics.
@@ -451,9 +526,10 @@ impl ReplicaSet {
             .stages
             .get(&key(model, stage))
             .map_or_else(Vec::new, |s| {
+                let now = Instant::now();
                 s.replicas
                     .iter()
-                    .map(|r| (r.token.worker_id.clone(), r.load))
+                    .map(|r| (r.token.worker_id.clone(), r.load_at(now)))
                     .collect()
             })
     }
@@ -471,6 +547,8 @@ pub struct Lease {
     set: Arc<ReplicaSet>,
     key: StageKey,
     id: ReplicaId,
+    /// The replica computed the batch (see [`Lease::computed`]).
+    computed: bool,
     items: usize,
     capacity: usize,
     worker_id: String,
@@ -507,9 +585,16 @@ impl Lease {
     /// Lowers the reservation to `items` (the batch actually formed), giving the rest back.
     pub fn shrink_to(&mut self, items: usize) {
         if items < self.items {
-            self.set.release(&self.key, self.id, self.items - items, 0);
+            self.set
+                .release(&self.key, self.id, self.items - items, 0, false);
             self.items = items;
         }
+    }
+
+    /// Marks the batch as computed by the replica (a good reply came): when the lease is
+    /// released, the replica's next rest starts over from [`FIRST_REST`].
+    pub fn computed(&mut self) {
+        self.computed = true;
     }
 
     /// Resolves once the replica's liveliness token is gone.
@@ -521,7 +606,8 @@ impl Lease {
 
 impl Drop for Lease {
     fn drop(&mut self) {
-        self.set.release(&self.key, self.id, self.items, 1);
+        self.set
+            .release(&self.key, self.id, self.items, 1, self.computed);
     }
 }
 
@@ -559,6 +645,7 @@ mod tests {
             outstanding,
             batches: usize::from(outstanding > 0),
             last_chosen,
+            resting: false,
         }
     }
 
@@ -600,6 +687,66 @@ mod tests {
             ..ANY
         };
         assert_eq!(choose(&loads, rules), None);
+    }
+
+    #[test]
+    fn resting_replicas_have_no_room_but_can_take_retries() {
+        let resting = ReplicaLoad {
+            resting: true,
+            ..load(0, 8, 0, 0)
+        };
+        let loads = [resting, load(1, 8, 6, 0)];
+        assert_eq!(
+            choose(&loads, ANY),
+            Some(1),
+            "the busier one, which has room"
+        );
+        assert_eq!(choose(&loads[..1], ANY), None);
+        let retry = ChoiceRules {
+            need_room: false,
+            ..ANY
+        };
+        assert_eq!(choose(&loads, retry), Some(0));
+    }
+
+    #[test]
+    fn refusals_rest_a_replica_longer_each_time_until_it_computes_a_batch() {
+        let (set, _) = set();
+        set.on_put(&token("a", 4));
+        let id = set.loads("m", Stage::Flow)[0].1.id;
+        let rests: Vec<_> = (0..8)
+            .map(|_| set.refused("m", Stage::Flow, id).unwrap())
+            .collect();
+        let ms: Vec<u128> = rests.iter().map(Duration::as_millis).collect();
+        assert_eq!(ms, [5, 10, 20, 40, 80, 160, 320, 320]);
+        assert!(set.loads("m", Stage::Flow)[0].1.resting);
+        assert_eq!(set.room("m", Stage::Flow), Some(0));
+        assert!(matches!(
+            set.try_lease("m", Stage::Flow, 1),
+            LeaseOutcome::AllBusy
+        ));
+        // A retry may still go there (it ignores room); its batch returning ends the rest...
+        let RetryOutcome::Leased(lease) = set.retry_lease("m", Stage::Flow, &[], 1) else {
+            panic!("a retry ignores the rest")
+        };
+        drop(lease);
+        assert!(!set.loads("m", Stage::Flow)[0].1.resting);
+        assert_eq!(set.room("m", Stage::Flow), Some(4));
+        // ...but only a computed batch makes the next rest short again.
+        assert_eq!(set.refused("m", Stage::Flow, id).unwrap(), LONGEST_REST);
+        let RetryOutcome::Leased(mut lease) = set.retry_lease("m", Stage::Flow, &[], 1) else {
+            panic!("a retry ignores the rest")
+        };
+        lease.computed();
+        drop(lease);
+        assert_eq!(set.refused("m", Stage::Flow, id).unwrap(), FIRST_REST);
+        // A rest also ends by itself.
+        std::thread::sleep(FIRST_REST + Duration::from_millis(5));
+        assert!(!set.loads("m", Stage::Flow)[0].1.resting);
+        assert!(
+            set.refused("m", Stage::Flow, id + 1).is_none(),
+            "no such replica"
+        );
     }
 
     fn set() -> (Arc<ReplicaSet>, Arc<Notify>) {

@@ -634,6 +634,92 @@ async fn a_failing_replica_is_retried_on_another_then_reported_with_its_code() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn batches_a_worker_refuses_as_overloaded_wait_for_it_and_are_served() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    let mesh = Mesh::start(dir, |_| {}).await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    // The only LLM replica's queue is full (another router's batches, say) for three batches.
+    let busy = Behaviour {
+        overloaded: 3,
+        ..Behaviour::default()
+    };
+    let l = mesh.worker(Stage::Llm, "l-busy", busy, 1).await;
+    let f = mesh
+        .worker(Stage::Flow, "f0", Behaviour::default(), 1)
+        .await;
+    let requests: Vec<_> = (1..=4)
+        .map(|i| request(&mesh.rules, i, 0.1 * i as f32, 5000))
+        .collect();
+    for (i, answer) in ask_all(&mesh, requests).await.iter().enumerate() {
+        assert_actions(answer, &mesh.rules, 0.1 * (i + 1) as f32);
+    }
+    let batches = l.batch_sizes();
+    assert!(
+        batches.len() > 3,
+        "the refusals happened and a batch was computed after them: {batches:?}"
+    );
+    let served: usize = batches[3..].iter().sum();
+    assert_eq!(
+        served, 4,
+        "every request computed once after the refusals: {batches:?}"
+    );
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_that_keeps_refusing_is_rested_and_the_request_ends_at_its_deadline() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    let mesh = Mesh::start(dir, |_| {}).await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    let full = Behaviour {
+        overloaded: usize::MAX,
+        ..Behaviour::default()
+    };
+    let l = mesh.worker(Stage::Llm, "l-full", full, 1).await;
+    let f = mesh
+        .worker(Stage::Flow, "f0", Behaviour::default(), 1)
+        .await;
+    let deadline = Duration::from_millis(1500);
+    let (req, tensors) = request(&mesh.rules, 1, 0.2, deadline.as_millis() as u32);
+    let start = Instant::now();
+    let answer = ask(&mesh, &req, &tensors).await;
+    let waited = start.elapsed();
+    assert_eq!(
+        code(&answer),
+        Some(ErrorCode::DeadlineExceeded),
+        "{:?}",
+        answer.0
+    );
+    assert!(
+        waited >= deadline - Duration::from_millis(100)
+            && waited < deadline + Duration::from_secs(1),
+        "answered after {waited:?}, deadline {deadline:?}"
+    );
+    // Rests of 5, 10, 20, ... 320 ms between refusals: about ten tries in 1.5 s, where
+    // re-sending at once would make hundreds.
+    let tries = l.batch_sizes().len();
+    assert!(
+        (2..=16).contains(&tries),
+        "{tries} tries at the refusing worker"
+    );
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_stage_without_replicas_means_unavailable_at_once() {
     let Some(dir) = golden_model_dir() else {
         return;

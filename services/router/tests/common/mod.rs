@@ -8,8 +8,9 @@
 //! with 2·tokens[0] + 1, flow fills `actions` with conditioning[0] + proprio[0]. A request whose
 //! images and proprio are all `c` therefore gets actions all equal to 3c + 1, so a test can tell
 //! whether each robot got its own answer. Behaviours: a delay before answering, a whole-batch
-//! error reply, per-item errors for chosen request ids, and vanishing (token and queryable
-//! dropped, the query held unanswered) on the first batch.
+//! error reply, refusing the first batches as `overloaded` (as a worker whose queue is full
+//! does), per-item errors for chosen request ids, and vanishing (token and queryable dropped,
+//! the query held unanswered) on the first batch.
 #![allow(dead_code)]
 
 use std::future::IntoFuture;
@@ -214,6 +215,9 @@ pub struct Behaviour {
     pub delay: Duration,
     /// Answer every batch with a whole-batch error reply.
     pub fail: bool,
+    /// Refuse this many batches first, with the `overloaded` error frame of a worker whose queue
+    /// is full (`usize::MAX`: every batch).
+    pub overloaded: usize,
     /// Answer these request ids with a per-item `invalid_request`.
     pub item_errors: Vec<u64>,
     /// Vanish on the first batch, if this flag (shared between workers) is still unset; the
@@ -285,6 +289,7 @@ impl FakeWorker {
             let (received, arrived, vanished) = state;
             let mut live = Some(live);
             let mut queryable = Some(queryable);
+            let mut refusals_left = behaviour.overloaded;
             loop {
                 let query = {
                     let Some(q) = queryable.as_ref() else { break };
@@ -325,6 +330,11 @@ impl FakeWorker {
                 }
                 if behaviour.fail {
                     let _ = query.reply_err("synthetic whole-batch failure").await;
+                    continue;
+                }
+                if refusals_left > 0 {
+                    refusals_left -= 1;
+                    let _ = query.reply_err(overloaded_frame(&id)).await;
                     continue;
                 }
                 let frame = answer(stage, &id, &rules, &behaviour, request, tensors);
@@ -382,6 +392,23 @@ impl FakeWorker {
         self.stop.send_replace(true);
         let _ = within("fake worker stops", 10, self.task).await;
     }
+}
+
+/// What a worker whose queue is full answers: an error frame (batch id 0, nothing computed).
+fn overloaded_frame(worker_id: &str) -> Vec<u8> {
+    let reply = StageBatchReply {
+        batch_id: 0,
+        worker_id: worker_id.to_owned(),
+        compute_ms: 0.0,
+        items: vec![ItemResult {
+            request_id: 0,
+            error: Some(ErrorBody::new(
+                ErrorCode::Overloaded,
+                "synthetic full queue",
+            )),
+        }],
+    };
+    encode(&reply, &[]).unwrap()
 }
 
 fn first(t: Option<&WireTensor>) -> f32 {
