@@ -6,9 +6,13 @@
 //! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
 //! a replica started later is used without restarting the router; bad input of every kind gets
 //! the right typed error without disturbing other robots or any process; a burst beyond the
-//! queues' capacity is refused as overloaded, quickly.
+//! queues' capacity is refused as overloaded, quickly; a worker whose own queue refuses batches
+//! (as one shared by several routers does) costs no robot an error.
 
 mod common;
+#[allow(dead_code)]
+#[path = "observability/http.rs"]
+mod http;
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -28,18 +32,33 @@ struct Mesh {
     logs: Scratch,
 }
 
+/// One worker process of a mesh: stage, worker id, extra flags.
+type WorkerSpec<'a> = (&'a str, &'a str, &'a [&'a str]);
+
 impl Mesh {
+    /// A router with `router_flags`, one vision, two LLM and one flow worker.
     fn start(name: &str, router_flags: &[&str]) -> Mesh {
+        Mesh::start_with(
+            name,
+            router_flags,
+            &[
+                ("vision", "vision-a", &[]),
+                ("llm", "llm-a", &[]),
+                ("llm", "llm-b", &[]),
+                ("flow", "flow-a", &[]),
+            ],
+        )
+    }
+
+    fn start_with(name: &str, router_flags: &[&str], workers: &[WorkerSpec]) -> Mesh {
         let logs = scratch(name);
         let model_dir = tiny_model(&logs);
         let port = free_port();
         let router = router(&model_dir, port, router_flags, &logs);
-        let workers = vec![
-            worker("vision", "vision-a", &model_dir, port, &logs),
-            worker("llm", "llm-a", &model_dir, port, &logs),
-            worker("llm", "llm-b", &model_dir, port, &logs),
-            worker("flow", "flow-a", &model_dir, port, &logs),
-        ];
+        let workers = workers
+            .iter()
+            .map(|(stage, id, extra)| worker_with(stage, id, &model_dir, port, extra, &logs))
+            .collect();
         let model = Arc::new(FoundryVla::load(&model_dir).unwrap());
         Mesh {
             port,
@@ -52,12 +71,8 @@ impl Mesh {
     }
 
     async fn ready(&self, session: &zenoh::Session) {
-        wait_for_workers(
-            session,
-            &["vision-a", "llm-a", "llm-b", "flow-a"],
-            Duration::from_secs(60),
-        )
-        .await;
+        let ids: Vec<&str> = self.workers.iter().map(|w| w.name.as_str()).collect();
+        wait_for_workers(session, &ids, Duration::from_secs(60)).await;
         // The router discovers the same tokens; its first good reply proves it is serving.
         let probe = probe(&self.model.config, "tiny", 999, 0, 5000);
         for attempt in 0..100 {
@@ -235,6 +250,66 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
         "only {served} of 40 requests served by the late replica"
     );
     assert!(mesh.router.alive(), "the router exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error() {
+    // The vision worker computes one batch and queues one more; the router keeps up to 16
+    // one-item batches outstanding at it. That is what a worker shared by several routers looks
+    // like to each of them: its queue is full although their own counts say there is room.
+    let metrics = free_port();
+    let metrics_listen = format!("127.0.0.1:{metrics}");
+    let small_queue = [
+        "--queue-depth",
+        "1",
+        "--metrics-listen",
+        metrics_listen.as_str(),
+    ];
+    let mut mesh = Mesh::start_with(
+        "refusing",
+        &["--max-batch", "1", "--max-queue-delay-ms", "0"],
+        &[
+            ("vision", "vision-small", &small_queue),
+            ("llm", "llm-a", &[]),
+            ("flow", "flow-a", &[]),
+        ],
+    );
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..24u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        tasks.spawn(async move {
+            for tick in 0..2 {
+                let p = probe(&model.config, "tiny", robot, tick, 20_000);
+                let (result, _) = send(&session, &p).await;
+                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
+                let got = actions_or_code(&reply)
+                    .unwrap_or_else(|code| panic!("robot {robot} tick {tick}: error {code}"));
+                let d = max_diff(&got, &reference(&model, &p, FLOW_STEPS));
+                assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
+            }
+        });
+    }
+    while let Some(done) = tasks.join_next().await {
+        done.expect("robot task");
+    }
+    // The refusals did happen: the worker counts them itself.
+    let page = http::get(metrics, "/metrics").expect("the worker's /metrics");
+    let refused: f64 = page
+        .body
+        .lines()
+        .filter(|l| {
+            l.starts_with("vla_worker_batches_total{") && l.contains("outcome=\"overloaded\"")
+        })
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum();
+    assert!(
+        refused > 0.0,
+        "the vision worker never refused a batch:\n{}",
+        page.body
+    );
+    assert!(mesh.all_alive(), "a process exited");
 }
 
 /// Polls a pinned future once without waiting.

@@ -108,7 +108,19 @@ pub fn router(model: &Path, port: u16, extra: &[&str], logs: &Path) -> Proc {
 
 /// A stage worker process connecting to the router on `port`.
 pub fn worker(stage: &str, id: &str, model: &Path, port: u16, logs: &Path) -> Proc {
-    let args: Vec<String> = vec![
+    worker_with(stage, id, model, port, &[], logs)
+}
+
+/// [`worker`] with `extra` flags after the usual ones.
+pub fn worker_with(
+    stage: &str,
+    id: &str,
+    model: &Path,
+    port: u16,
+    extra: &[&str],
+    logs: &Path,
+) -> Proc {
+    let mut args: Vec<String> = vec![
         "serve".into(),
         stage.into(),
         "--model".into(),
@@ -118,6 +130,7 @@ pub fn worker(stage: &str, id: &str, model: &Path, port: u16, logs: &Path) -> Pr
         "--connect".into(),
         format!("tcp/127.0.0.1:{port}"),
     ];
+    args.extend(extra.iter().map(|s| s.to_string()));
     Proc::start(id, &args, logs)
 }
 
