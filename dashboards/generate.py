@@ -583,11 +583,14 @@ def stage_row(lay, stage, title):
         timeseries(
             f"{stage}: retries",
             "Batch attempts that failed as a whole (a replica vanished, stayed silent or "
-            "answered an error), and the batches sent again because of them.",
+            "answered an error), the batches sent again because of them, and batches a worker "
+            "refused as overloaded (its own queue full, e.g. shared with other routers), which "
+            "wait in the router's queue instead.",
             "ops",
             [
                 (f"sum(rate(vla_router_stage_failed_attempts_total{{{s}}}[{RI}]))", "failed attempts/s"),
                 (f"sum(rate(vla_router_stage_retries_total{{{s}}}[{RI}]))", "retries/s"),
+                (f"sum(rate(vla_router_stage_refused_batches_total{{{s}}}[{RI}]))", "refused/s"),
             ],
         ),
         5,

@@ -257,17 +257,20 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
     // The vision worker computes one batch and queues one more; the router keeps up to 16
     // one-item batches outstanding at it. That is what a worker shared by several routers looks
     // like to each of them: its queue is full although their own counts say there is room.
-    let metrics = free_port();
-    let metrics_listen = format!("127.0.0.1:{metrics}");
-    let small_queue = [
-        "--queue-depth",
-        "1",
-        "--metrics-listen",
-        metrics_listen.as_str(),
-    ];
+    let (worker_metrics, router_metrics) = (free_port(), free_port());
+    let worker_listen = format!("127.0.0.1:{worker_metrics}");
+    let router_listen = format!("127.0.0.1:{router_metrics}");
+    let small_queue = ["--queue-depth", "1", "--metrics-listen", &worker_listen];
     let mut mesh = Mesh::start_with(
         "refusing",
-        &["--max-batch", "1", "--max-queue-delay-ms", "0"],
+        &[
+            "--max-batch",
+            "1",
+            "--max-queue-delay-ms",
+            "0",
+            "--metrics-listen",
+            &router_listen,
+        ],
         &[
             ("vision", "vision-small", &small_queue),
             ("llm", "llm-a", &[]),
@@ -294,22 +297,41 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
     while let Some(done) = tasks.join_next().await {
         done.expect("robot task");
     }
-    // The refusals did happen: the worker counts them itself.
-    let page = http::get(metrics, "/metrics").expect("the worker's /metrics");
-    let refused: f64 = page
-        .body
-        .lines()
-        .filter(|l| {
-            l.starts_with("vla_worker_batches_total{") && l.contains("outcome=\"overloaded\"")
-        })
-        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
-        .sum();
-    assert!(
-        refused > 0.0,
-        "the vision worker never refused a batch:\n{}",
-        page.body
+    // The refusals did happen (the worker counts them itself), and the router counted them as
+    // refusals, not as failed attempts.
+    let refused = scrape(
+        worker_metrics,
+        "vla_worker_batches_total{",
+        "outcome=\"overloaded\"",
     );
+    assert!(refused > 0.0, "the vision worker never refused a batch");
+    let requeued = scrape(
+        router_metrics,
+        "vla_router_stage_refused_batches_total{",
+        "stage=\"vision\"",
+    );
+    assert_eq!(
+        requeued, refused,
+        "refusals the router saw against those the worker sent"
+    );
+    let failed = scrape(
+        router_metrics,
+        "vla_router_stage_failed_attempts_total{",
+        "",
+    );
+    assert_eq!(failed, 0.0, "a refusal counted as a failed attempt");
     assert!(mesh.all_alive(), "a process exited");
+}
+
+/// The sum of the samples on `port`'s `/metrics` whose line starts with `series` and contains
+/// `label`.
+fn scrape(port: u16, series: &str, label: &str) -> f64 {
+    let page = http::get(port, "/metrics").expect("a /metrics page");
+    page.body
+        .lines()
+        .filter(|l| l.starts_with(series) && l.contains(label))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+        .sum()
 }
 
 /// Polls a pinned future once without waiting.

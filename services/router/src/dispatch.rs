@@ -36,8 +36,8 @@
 //! taken as the batch's) or plain UTF-8 text (taken as an `internal` message).
 //!
 //! Metrics, per attempt: the batch size and an in-flight batch when it is sent; the time to the
-//! worker's reply when one came (a good reply, an error reply or a malformed one); a failed
-//! attempt, and a retry when the batch goes out again.
+//! worker's reply when one came (a good reply, an error reply or a malformed one); a refused
+//! batch, or a failed attempt and a retry when the batch goes out again.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -202,7 +202,11 @@ pub(crate) async fn run_batch(
                 failure = ?failure, "batch attempt failed"
             );
         }
-        ctx.metrics.batch_failed();
+        if refused {
+            ctx.metrics.batch_refused();
+        } else {
+            ctx.metrics.batch_failed();
+        }
         // Release the failed replica's load before choosing the next one.
         let replica = lease.replica();
         drop(lease);
@@ -261,7 +265,6 @@ fn requeue_refused(
             wake.notify_one();
         });
     }
-    ctx.metrics.batch_retried();
     for q in &mut batch {
         q.item.attempts = attempts;
     }

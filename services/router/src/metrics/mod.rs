@@ -54,6 +54,10 @@ pub const STAGE_RETRIES_TOTAL: &str = "vla_router_stage_retries_total";
 /// `vla_router_stage_failed_attempts_total{model, stage}`: batch attempts that failed as a whole
 /// (beyond the contract; the retries' cause).
 pub const STAGE_FAILED_ATTEMPTS_TOTAL: &str = "vla_router_stage_failed_attempts_total";
+/// `vla_router_stage_refused_batches_total{model, stage}`: batches a worker refused as
+/// `overloaded` (its own queue full) and the router put back in its queue; saturation, not a
+/// failure, so counted apart from the failed attempts.
+pub const STAGE_REFUSED_BATCHES_TOTAL: &str = "vla_router_stage_refused_batches_total";
 /// `vla_router_stage_live_replicas{model, stage}`: replicas seen through liveliness.
 pub const STAGE_LIVE_REPLICAS: &str = "vla_router_stage_live_replicas";
 /// `vla_router_ready`: 1 when every stage of every served model has a live replica.
@@ -111,6 +115,7 @@ pub struct StageMetrics {
     rejections: Vec<IntCounter>,
     retries: IntCounter,
     failed_attempts: IntCounter,
+    refused_batches: IntCounter,
     live_replicas: IntGauge,
 }
 
@@ -160,6 +165,13 @@ impl StageMetrics {
     pub fn batch_retried(&self) {
         if self.record {
             self.retries.inc();
+        }
+    }
+
+    /// A worker refused a batch as overloaded; the batch went back to the queue.
+    pub fn batch_refused(&self) {
+        if self.record {
+            self.refused_batches.inc();
         }
     }
 
@@ -279,6 +291,13 @@ impl RouterMetrics {
             &["model", "stage"],
         )
         .map_err(register_err)?;
+        let refused = counter_vec(
+            r,
+            STAGE_REFUSED_BATCHES_TOTAL,
+            "Batches a worker refused as overloaded (its queue was full), put back in the queue.",
+            &["model", "stage"],
+        )
+        .map_err(register_err)?;
         let live = gauge_vec(
             r,
             STAGE_LIVE_REPLICAS,
@@ -325,6 +344,7 @@ impl RouterMetrics {
                     .collect(),
                 retries: retries.with_label_values(&l),
                 failed_attempts: failed.with_label_values(&l),
+                refused_batches: refused.with_label_values(&l),
                 live_replicas: live.with_label_values(&l),
             };
             per_stage.push((model.clone(), *stage, Arc::new(metrics)));
