@@ -118,13 +118,6 @@ impl Replica {
     }
 }
 
-impl StageReplicas {
-    /// The loads of all replicas at `now`, in replica order.
-    fn loads(&self, now: Instant) -> Vec<ReplicaLoad> {
-        self.replicas.iter().map(|r| r.load_at(now)).collect()
-    }
-}
-
 struct StageReplicas {
     replicas: Vec<Replica>,
     wake: Arc<Notify>,
@@ -133,6 +126,11 @@ struct StageReplicas {
 }
 
 impl StageReplicas {
+    /// The loads of all replicas at `now`, in replica order.
+    fn loads(&self, now: Instant) -> Vec<ReplicaLoad> {
+        self.replicas.iter().map(|r| r.load_at(now)).collect()
+    }
+
     /// Mirrors the replica count into the live gauge.
     fn set_gauge(&self) {
         if let Some(gauge) = &self.live {
