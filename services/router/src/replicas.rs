@@ -55,8 +55,6 @@ pub struct ReplicaLoad {
     pub batches: usize,
     /// When it was last chosen (a counter; lower is longer ago).
     pub last_chosen: u64,
-    /// Resting after refusing a batch as overloaded: no room, whatever the counts say.
-    pub resting: bool,
 }
 
 /// What a choice must respect.
@@ -68,6 +66,8 @@ pub struct ChoiceRules<'a> {
     pub min_capacity: usize,
     /// Replicas not to choose (those a batch already failed on).
     pub exclude: &'a [ReplicaId],
+    /// Replicas without room whatever their counts say (resting after a refusal).
+    pub resting: &'a [ReplicaId],
 }
 
 /// The index of the replica to use, or `None` when none qualifies.
@@ -77,7 +77,9 @@ pub fn choose(replicas: &[ReplicaLoad], rules: ChoiceRules<'_>) -> Option<usize>
         .enumerate()
         .filter(|(_, r)| !rules.exclude.contains(&r.id))
         .filter(|(_, r)| r.capacity >= rules.min_capacity)
-        .filter(|(_, r)| !rules.need_room || (r.outstanding < r.capacity && !r.resting))
+        .filter(|(_, r)| {
+            !rules.need_room || (r.outstanding < r.capacity && !rules.resting.contains(&r.id))
+        })
         .min_by_key(|(_, r)| (r.outstanding, r.batches, r.last_chosen))
         .map(|(i, _)| i)
 }
@@ -96,7 +98,6 @@ pub const FIRST_REST: Duration = Duration::from_millis(5);
 pub const LONGEST_REST: Duration = Duration::from_millis(320);
 
 struct Replica {
-    /// Its counts; `load.resting` is derived from `resting_until` whenever loads are read.
     load: ReplicaLoad,
     token: WorkerToken,
     liveliness_key: String,
@@ -108,16 +109,6 @@ struct Replica {
     next_rest: Duration,
 }
 
-impl Replica {
-    /// Its load as the choice sees it at `now`.
-    fn load_at(&self, now: Instant) -> ReplicaLoad {
-        ReplicaLoad {
-            resting: self.resting_until.is_some_and(|until| now < until),
-            ..self.load
-        }
-    }
-}
-
 struct StageReplicas {
     replicas: Vec<Replica>,
     wake: Arc<Notify>,
@@ -126,9 +117,18 @@ struct StageReplicas {
 }
 
 impl StageReplicas {
-    /// The loads of all replicas at `now`, in replica order.
-    fn loads(&self, now: Instant) -> Vec<ReplicaLoad> {
-        self.replicas.iter().map(|r| r.load_at(now)).collect()
+    /// The loads of all replicas, in replica order.
+    fn loads(&self) -> Vec<ReplicaLoad> {
+        self.replicas.iter().map(|r| r.load).collect()
+    }
+
+    /// The replicas resting at `now`.
+    fn resting(&self, now: Instant) -> Vec<ReplicaId> {
+        self.replicas
+            .iter()
+            .filter(|r| r.resting_until.is_some_and(|until| now < until))
+            .map(|r| r.load.id)
+            .collect()
     }
 
     /// Mirrors the replica count into the live gauge.
@@ -313,7 +313,6 @@ impl ReplicaSet {
                 outstanding: 0,
                 batches: 0,
                 last_chosen: 0,
-                resting: false,
             },
             token,
             liveliness_key: key.to_owned(),
@@ -375,11 +374,12 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return None;
         }
-        let loads = stages.loads(Instant::now());
+        let (loads, resting) = (stages.loads(), stages.resting(Instant::now()));
         let rules = ChoiceRules {
             need_room: true,
             min_capacity: 1,
             exclude: &[],
+            resting: &resting,
         };
         Some(choose(&loads, rules).map_or(0, |i| loads[i].capacity - loads[i].outstanding))
     }
@@ -401,11 +401,12 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return LeaseOutcome::NoReplicas;
         }
-        let loads = stages.loads(Instant::now());
+        let (loads, resting) = (stages.loads(), stages.resting(Instant::now()));
         let rules = ChoiceRules {
             need_room: true,
             min_capacity: 1,
             exclude: &[],
+            resting: &resting,
         };
         let Some(i) = choose(&loads, rules) else {
             return LeaseOutcome::AllBusy;
@@ -433,11 +434,12 @@ impl ReplicaSet {
         if stages.replicas.is_empty() {
             return RetryOutcome::NoReplicas;
         }
-        let loads = stages.loads(Instant::now());
+        let loads = stages.loads();
         let rules = ChoiceRules {
             need_room: false,
             min_capacity: items,
             exclude,
+            resting: &[],
         };
         match choose(&loads, rules) {
             Some(i) => {
@@ -524,10 +526,9 @@ impl ReplicaSet {
             .stages
             .get(&key(model, stage))
             .map_or_else(Vec::new, |s| {
-                let now = Instant::now();
                 s.replicas
                     .iter()
-                    .map(|r| (r.token.worker_id.clone(), r.load_at(now)))
+                    .map(|r| (r.token.worker_id.clone(), r.load))
                     .collect()
             })
     }
@@ -643,7 +644,6 @@ mod tests {
             outstanding,
             batches: usize::from(outstanding > 0),
             last_chosen,
-            resting: false,
         }
     }
 
@@ -651,6 +651,7 @@ mod tests {
         need_room: true,
         min_capacity: 1,
         exclude: &[],
+        resting: &[],
     };
 
     #[test]
@@ -666,7 +667,7 @@ mod tests {
         let retry = ChoiceRules {
             need_room: false,
             min_capacity: 3,
-            exclude: &[],
+            ..ANY
         };
         assert_eq!(choose(&loads, retry), Some(0));
     }
@@ -689,20 +690,20 @@ mod tests {
 
     #[test]
     fn resting_replicas_have_no_room_but_can_take_retries() {
-        let resting = ReplicaLoad {
-            resting: true,
-            ..load(0, 8, 0, 0)
+        let loads = [load(0, 8, 0, 0), load(1, 8, 6, 0)];
+        let rules = ChoiceRules {
+            resting: &[0],
+            ..ANY
         };
-        let loads = [resting, load(1, 8, 6, 0)];
         assert_eq!(
-            choose(&loads, ANY),
+            choose(&loads, rules),
             Some(1),
             "the busier one, which has room"
         );
-        assert_eq!(choose(&loads[..1], ANY), None);
+        assert_eq!(choose(&loads[..1], rules), None);
         let retry = ChoiceRules {
             need_room: false,
-            ..ANY
+            ..rules
         };
         assert_eq!(choose(&loads, retry), Some(0));
     }
@@ -717,7 +718,6 @@ mod tests {
             .collect();
         let ms: Vec<u128> = rests.iter().map(Duration::as_millis).collect();
         assert_eq!(ms, [5, 10, 20, 40, 80, 160, 320, 320]);
-        assert!(set.loads("m", Stage::Flow)[0].1.resting);
         assert_eq!(set.room("m", Stage::Flow), Some(0));
         assert!(matches!(
             set.try_lease("m", Stage::Flow, 1),
@@ -728,7 +728,6 @@ mod tests {
             panic!("a retry ignores the rest")
         };
         drop(lease);
-        assert!(!set.loads("m", Stage::Flow)[0].1.resting);
         assert_eq!(set.room("m", Stage::Flow), Some(4));
         // ...but only a computed batch makes the next rest short again.
         assert_eq!(set.refused("m", Stage::Flow, id).unwrap(), LONGEST_REST);
@@ -739,8 +738,9 @@ mod tests {
         drop(lease);
         assert_eq!(set.refused("m", Stage::Flow, id).unwrap(), FIRST_REST);
         // A rest also ends by itself.
+        assert_eq!(set.room("m", Stage::Flow), Some(0));
         std::thread::sleep(FIRST_REST + Duration::from_millis(5));
-        assert!(!set.loads("m", Stage::Flow)[0].1.resting);
+        assert_eq!(set.room("m", Stage::Flow), Some(4));
         assert!(
             set.refused("m", Stage::Flow, id + 1).is_none(),
             "no such replica"
