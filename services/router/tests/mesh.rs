@@ -639,18 +639,12 @@ async fn batches_a_worker_refuses_as_overloaded_wait_for_it_and_are_served() {
         return;
     };
     let mesh = Mesh::start(dir, |_| {}).await;
-    let v = mesh
-        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
-        .await;
     // The only LLM replica's queue is full (another router's batches, say) for three batches.
     let busy = Behaviour {
         overloaded: 3,
         ..Behaviour::default()
     };
-    let l = mesh.worker(Stage::Llm, "l-busy", busy, 1).await;
-    let f = mesh
-        .worker(Stage::Flow, "f0", Behaviour::default(), 1)
-        .await;
+    let [v, l, f] = mesh.pipeline_where(Stage::Llm, "l-busy", busy).await;
     let requests: Vec<_> = (1..=4)
         .map(|i| request(&mesh.rules, i, 0.1 * i as f32, 5000))
         .collect();
@@ -679,17 +673,11 @@ async fn a_worker_that_keeps_refusing_is_rested_and_the_request_ends_at_its_dead
         return;
     };
     let mesh = Mesh::start(dir, |_| {}).await;
-    let v = mesh
-        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
-        .await;
     let full = Behaviour {
         overloaded: usize::MAX,
         ..Behaviour::default()
     };
-    let l = mesh.worker(Stage::Llm, "l-full", full, 1).await;
-    let f = mesh
-        .worker(Stage::Flow, "f0", Behaviour::default(), 1)
-        .await;
+    let [v, l, f] = mesh.pipeline_where(Stage::Llm, "l-full", full).await;
     let deadline = Duration::from_millis(1500);
     let (req, tensors) = request(&mesh.rules, 1, 0.2, deadline.as_millis() as u32);
     let start = Instant::now();

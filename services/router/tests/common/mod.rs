@@ -168,13 +168,33 @@ impl Mesh {
 
     /// One plain worker per stage.
     pub async fn pipeline(&self) -> [FakeWorker; 3] {
-        [
-            self.worker(Stage::Vision, "v0", Behaviour::default(), 1)
-                .await,
-            self.worker(Stage::Llm, "l0", Behaviour::default(), 1).await,
-            self.worker(Stage::Flow, "f0", Behaviour::default(), 1)
-                .await,
-        ]
+        self.pipeline_where(Stage::Vision, "v0", Behaviour::default())
+            .await
+    }
+
+    /// One worker per stage, in stage order: `stage`'s is `id` and behaves as `behaviour`, the
+    /// others are plain.
+    pub async fn pipeline_where(
+        &self,
+        stage: Stage,
+        id: &str,
+        behaviour: Behaviour,
+    ) -> [FakeWorker; 3] {
+        let mut workers = Vec::with_capacity(3);
+        for (s, plain_id) in [
+            (Stage::Vision, "v0"),
+            (Stage::Llm, "l0"),
+            (Stage::Flow, "f0"),
+        ] {
+            workers.push(if s == stage {
+                self.worker(s, id, behaviour.clone(), 1).await
+            } else {
+                self.worker(s, plain_id, Behaviour::default(), 1).await
+            });
+        }
+        workers
+            .try_into()
+            .unwrap_or_else(|_| unreachable!("three stages"))
     }
 
     pub async fn stop(mut self) {
