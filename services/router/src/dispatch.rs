@@ -24,13 +24,14 @@
 //! there is room first; it waits there like any queued item, until its deadline. The robot sees
 //! `overloaded` only from this router's own full queue, which is the back-pressure it can act on.
 //!
-//! Any other failed attempt (vanished, no reply, an error reply, an undecodable or mismatched reply) is
-//! retried on a replica the batch has not tried, if one holds the whole batch, while attempts
-//! remain (`max_attempts`) and some item's deadline has not passed. When only smaller replicas
-//! remain, the items go back to the head of the stage queue to be re-batched. Otherwise every
-//! item gets the failure's error: `unavailable` for a vanished or silent replica, the worker's own
-//! code for an error reply, `internal` for a malformed reply. Per-item errors inside a good reply
-//! are final for that item only (the worker's code) and never retried: the input was the problem.
+//! Any other failed attempt (vanished, no reply, an error reply, an undecodable or mismatched
+//! reply) is retried on a replica the batch has not tried, if one holds the whole batch, while
+//! attempts remain (`max_attempts`) and some item's deadline has not passed. When only smaller
+//! replicas remain, the items go back to the head of the stage queue to be re-batched. Otherwise
+//! every item gets the failure's error: `unavailable` for a vanished or silent replica, the
+//! worker's own code for an error reply, `internal` for a malformed reply. Per-item errors inside
+//! a good reply are final for that item only (the worker's code) and never retried: the input
+//! was the problem.
 //!
 //! An error reply (`query.reply_err`) may carry a `StageBatchReply` frame (its first item error is
 //! taken as the batch's) or plain UTF-8 text (taken as an `internal` message).
@@ -196,15 +197,12 @@ pub(crate) async fn run_batch(
                 model = %ctx.model, %stage, %worker, items = batch.len(),
                 "worker refused the batch as overloaded; requeued"
             );
+            ctx.metrics.batch_refused();
         } else {
             tracing::warn!(
                 model = %ctx.model, %stage, %worker, items = batch.len(), attempt = attempts,
                 failure = ?failure, "batch attempt failed"
             );
-        }
-        if refused {
-            ctx.metrics.batch_refused();
-        } else {
             ctx.metrics.batch_failed();
         }
         // Release the failed replica's load before choosing the next one.

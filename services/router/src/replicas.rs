@@ -18,10 +18,10 @@
 //! touches the new one's counts.
 //!
 //! The choice ([`choose`], a pure function): among the replicas with room (outstanding items below
-//! capacity, and not resting: below), the one with the fewest outstanding items, then the fewest batches in flight, then
-//! the one longest unchosen, so idle replicas take turns. A retry ignores room (the batch is
-//! formed and its deadline running) but needs a replica that has not failed it yet and whose
-//! capacity holds the whole batch.
+//! capacity, and not resting: below), the one with the fewest outstanding items, then the fewest
+//! batches in flight, then the one longest unchosen, so idle replicas take turns. A retry ignores
+//! room (the batch is formed and its deadline running) but needs a replica that has not failed it
+//! yet and whose capacity holds the whole batch.
 //!
 //! A worker's queue can be full although this router's count says there is room: other routers
 //! send to it too. A replica that refuses a batch as `overloaded` therefore *rests*
