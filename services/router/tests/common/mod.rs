@@ -345,16 +345,17 @@ impl FakeWorker {
                         break;
                     }
                 }
+                // A full queue refuses at once, before any compute time.
+                if refusals_left > 0 {
+                    refusals_left -= 1;
+                    let _ = query.reply_err(overloaded_frame(&id)).await;
+                    continue;
+                }
                 if !behaviour.delay.is_zero() {
                     tokio::time::sleep(behaviour.delay).await;
                 }
                 if behaviour.fail {
                     let _ = query.reply_err("synthetic whole-batch failure").await;
-                    continue;
-                }
-                if refusals_left > 0 {
-                    refusals_left -= 1;
-                    let _ = query.reply_err(overloaded_frame(&id)).await;
                     continue;
                 }
                 let frame = answer(stage, &id, &rules, &behaviour, request, tensors);
