@@ -108,21 +108,21 @@ impl Kernel for Amx {
     ) {
         let panel = panel.cast::<u16>();
         let seg_tiles = split.seg / KTILE;
+        let k_tiles = split.parts * seg_tiles;
         for r in r0..r1 {
-            // SAFETY: as in `convert`, with k_tiles = 3·seg_tiles.
+            // SAFETY: as in `convert`, with k_tiles = parts·seg_tiles.
             unsafe {
                 convert_split_chunks(
                     a.as_ptr().add(r * a_stride),
-                    split.k,
-                    seg_tiles,
-                    panel.add(panel_row(r, 3 * seg_tiles)),
+                    split,
+                    panel.add(panel_row(r, k_tiles)),
                     TILE_ELEMS,
                 )
             };
         }
         if r1 == rows {
             // SAFETY: as in `convert`.
-            unsafe { zero_pad_rows(panel, rows, 3 * seg_tiles) };
+            unsafe { zero_pad_rows(panel, rows, k_tiles) };
         }
     }
 

@@ -74,15 +74,13 @@ impl Kernel for Avx512Bf16 {
         panel: *mut u8,
     ) {
         let panel = panel.cast::<u16>();
-        let seg_chunks = split.seg / KTILE;
         for r in r0..r1 {
-            // SAFETY: as in `convert`, with row stride 3·seg = k_pad.
+            // SAFETY: as in `convert`, with row stride parts·seg = k_pad.
             unsafe {
                 convert_split_chunks(
                     a.as_ptr().add(r * a_stride),
-                    split.k,
-                    seg_chunks,
-                    panel.add(r * 3 * split.seg),
+                    split,
+                    panel.add(r * split.depth()),
                     KTILE,
                 )
             };
@@ -153,27 +151,31 @@ unsafe fn load_chunk(src: *const f32, k: usize, base: usize) -> (__m512, __m512)
     }
 }
 
-/// Like [`convert_chunks`] for the left operand of a split product: the `seg_chunks` chunks of
-/// `hi = bf16(x)` go to chunks `0..seg_chunks` and again to `2·seg_chunks..`, those of
-/// `lo = bf16(x − hi)` to `seg_chunks..2·seg_chunks`.
+/// Like [`convert_chunks`] for the left operand of a split product ([`Split`], `seg_chunks =
+/// split.seg / 32`): the chunks of `hi = bf16(x)` go to chunks `0..seg_chunks` and, with three
+/// parts, again to `2·seg_chunks..`, those of `lo = bf16(x − hi)` to `seg_chunks..2·seg_chunks`.
 ///
 /// # Safety
-/// As [`convert_chunks`] with `3 · seg_chunks` destination chunks.
+/// As [`convert_chunks`] with `k = split.k` and `split.parts · seg_chunks` destination chunks.
 #[target_feature(enable = "avx512f,avx512bf16")]
 pub(crate) unsafe fn convert_split_chunks(
     src: *const f32,
-    k: usize,
-    seg_chunks: usize,
+    split: Split,
     dst: *mut u16,
     chunk_stride: usize,
 ) {
+    let seg_chunks = split.seg / KTILE;
+    if split.parts == 1 {
+        // SAFETY: forwarded contract; one part is the plain conversion.
+        return unsafe { convert_chunks(src, split.k, seg_chunks, dst, chunk_stride) };
+    }
     let widen =
         |half: __m256i| _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(half)));
     for c in 0..seg_chunks {
         // SAFETY: `load_chunk` reads inside `src[..k]`; the three stores write 64 bytes inside
         // chunks c, seg_chunks + c and 2·seg_chunks + c of `dst`.
         unsafe {
-            let (lo, hi) = load_chunk(src, k, c * KTILE);
+            let (lo, hi) = load_chunk(src, split.k, c * KTILE);
             let head: __m512i = std::mem::transmute(_mm512_cvtne2ps_pbh(hi, lo));
             let rest_lo = _mm512_sub_ps(lo, widen(_mm512_castsi512_si256(head)));
             let rest_hi = _mm512_sub_ps(hi, widen(_mm512_extracti64x4_epi64::<1>(head)));

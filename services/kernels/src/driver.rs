@@ -45,13 +45,13 @@ pub(crate) trait Kernel {
 
     /// Like [`Kernel::convert`] for the left operand of a split product ([`crate::SplitWeight`]):
     /// row `r` of `a` (its `split.k` values from `r · a_stride` on) becomes `[hi, lo, hi]`, each
-    /// part `split.seg` long (zero past `split.k`), with `hi = bf16(x)` and `lo = bf16(x − hi)`.
-    /// The default stages the three parts in f32 and converts them as a whole row; the x86
-    /// kernels write them straight from `a`.
+    /// part `split.seg` long (zero past `split.k`), with `hi = bf16(x)` and `lo = bf16(x − hi)`;
+    /// with one part, `[hi]`. The default stages the parts in f32 and converts them as a whole
+    /// row; the x86 kernels write them straight from `a`.
     ///
     /// # Safety
-    /// As [`Kernel::convert`] with `k_pad = 3 · split.seg`, and `a.len() >= (rows − 1) · a_stride
-    /// + split.k`, `a_stride >= split.k`.
+    /// As [`Kernel::convert`] with `k_pad = split.depth()`, and `a.len() >= (rows − 1) ·
+    /// a_stride + split.k`, `a_stride >= split.k`.
     unsafe fn convert_split(
         a: &[f32],
         a_stride: usize,
@@ -62,13 +62,16 @@ pub(crate) trait Kernel {
         panel: *mut u8,
     ) {
         let (k, seg) = (split.k, split.seg);
-        let k_pad = 3 * seg;
+        let k_pad = split.depth();
         let mut staged = vec![0.0f32; rows * k_pad];
         for r in r0..r1 {
             let parts = &mut staged[r * k_pad..(r + 1) * k_pad];
             for (i, &x) in a[r * a_stride..r * a_stride + k].iter().enumerate() {
-                let hi = f32::from_bits(u32::from(bf16_bits_rne(x)) << 16);
-                (parts[i], parts[seg + i], parts[2 * seg + i]) = (x, x - hi, x);
+                parts[i] = x;
+                if split.parts == 3 {
+                    let hi = f32::from_bits(u32::from(bf16_bits_rne(x)) << 16);
+                    (parts[seg + i], parts[2 * seg + i]) = (x - hi, x);
+                }
             }
         }
         // SAFETY: forwarded contract; `staged` holds `rows` rows of `k_pad` values.
@@ -181,7 +184,7 @@ pub(crate) unsafe fn run_split<K: Kernel>(
     out: &mut [f32],
     accumulate: bool,
 ) {
-    // SAFETY: forwarded contract; the panel of `w.k_pad() = 3 · split.seg` holds the three parts,
+    // SAFETY: forwarded contract; the panel of `w.k_pad() = split.depth()` holds every part,
     // and each block's rows lie in `a` from its first row on.
     unsafe {
         blocks_serial::<K>(m, w, strips, out, accumulate, |r0, rows, panel| {

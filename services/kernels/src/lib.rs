@@ -26,10 +26,11 @@
 //! # Ok::<(), vla_kernels::KernelError>(())
 //! ```
 //!
-//! A third operation serves products of two activations, where bf16 is too coarse:
-//! [`matmul_split_on_this_thread`] on a [`SplitWeight`] takes every operand as a bf16 head plus
-//! a bf16 remainder and keeps about 16 significand bits for three times one bf16 product's work
-//! (the `split` module).
+//! A third operation serves products of two activations (attention's), on operands packed per
+//! call: [`matmul_split_on_this_thread`] on a [`SplitWeight`] takes every operand as a bf16 head
+//! plus a bf16 remainder and keeps about 16 significand bits for three times one bf16 product's
+//! work ([`Rounding::Split`]), or rounds each operand to bf16 once ([`Rounding::Bf16`]) (the
+//! `split` module).
 //!
 //! # Kernels
 //!
@@ -111,7 +112,7 @@ pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};
 pub use split::{
     matmul_split_columns_on_this_thread, matmul_split_on_this_thread,
-    matmul_split_strided_on_this_thread, SplitWeight,
+    matmul_split_strided_on_this_thread, Rounding, SplitWeight,
 };
 
 /// A bf16 GEMM implementation.

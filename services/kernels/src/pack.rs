@@ -17,7 +17,7 @@
 //! another kernel without repacking ([`PackedWeight::with_kind`]).
 
 use crate::buffer::{take_spare, AlignedBuf};
-use crate::{kernel_available, KernelError, KernelKind};
+use crate::{kernel_available, KernelError, KernelKind, Rounding};
 use rayon::prelude::*;
 
 /// Output columns per strip (one AMX tile's width in f32, one ZMM register).
@@ -155,8 +155,8 @@ impl Source<'_> {
 }
 
 /// A weight's shape as packed. For a split weight ([`crate::SplitWeight`]) `k` is the stored
-/// depth `3 · seg` and `split` holds the weight's own depth: stored input `g·seg + i` is part `g`
-/// (hi, hi, lo) of input `i`, zero for `i` past the weight's depth.
+/// depth `parts · seg` and `split` holds the weight's own depth: stored input `g·seg + i` is part
+/// `g` (hi, hi, lo; or hi alone) of input `i`, zero for `i` past the weight's depth.
 #[derive(Clone, Copy)]
 struct Shape {
     n: usize,
@@ -165,19 +165,30 @@ struct Shape {
     split: Option<Split>,
 }
 
-/// The split of a weight's depth `k` into three segments of `seg` (a multiple of 32).
+/// The split of a weight's depth `k` into `parts` segments of `seg` (a multiple of 32): three
+/// (hi, hi, lo) for [`Rounding::Split`], one (hi) for [`Rounding::Bf16`].
 #[derive(Clone, Copy)]
 pub(crate) struct Split {
     pub(crate) k: usize,
     pub(crate) seg: usize,
+    pub(crate) parts: usize,
 }
 
 impl Split {
-    pub(crate) fn new(k: usize) -> Self {
+    pub(crate) fn new(k: usize, rounding: Rounding) -> Self {
         Split {
             k,
             seg: k.next_multiple_of(KTILE),
+            parts: match rounding {
+                Rounding::Bf16 => 1,
+                Rounding::Split => 3,
+            },
         }
+    }
+
+    /// The stored depth: every part.
+    pub(crate) fn depth(&self) -> usize {
+        self.parts * self.seg
     }
 }
 
@@ -498,7 +509,7 @@ impl PackedWeight {
         kernel_available(kind)?;
         let expected = n * k;
         let source_k = k;
-        let k = split.map_or(k, |split| 3 * split.seg);
+        let k = split.map_or(k, |split| split.depth());
         let k_pad = k.next_multiple_of(KTILE);
         let strips = n.div_ceil(STRIP);
         let strip_len = k_pad * STRIP;
@@ -715,10 +726,10 @@ mod tests {
                 k_pad: k.next_multiple_of(KTILE),
                 split: None,
             };
-            let split = Split::new(k);
+            let split = Split::new(k, Rounding::Split);
             let parts = Shape {
-                k: 3 * split.seg,
-                k_pad: 3 * split.seg,
+                k: split.depth(),
+                k_pad: split.depth(),
                 split: Some(split),
                 ..whole
             };

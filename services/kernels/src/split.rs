@@ -9,15 +9,31 @@
 //! each row of `a` converted as `[hi | lo | hi]` (each part padded to 32), so a split product
 //! costs three bf16 products and no extra pass. On AMX that is still several times faster than
 //! f32 FMAs; attention uses it for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
+//!
+//! The same weights and products come with one part instead of three ([`Rounding::Bf16`]):
+//! `hi_a·hi_w` alone, each operand rounded to bf16 once, which is how torch's bf16 autocast
+//! multiplies attention's operands. It costs a third of the split product and runs on every
+//! bf16 kernel.
 
 use crate::pack::{PackedWeight, Rows, Source, Split, STRIP};
 use crate::{
     check_lengths, check_output, kernel_available, rows_overflow, KernelError, KernelKind,
 };
 
-/// A weight `[n × k]` packed in three parts for split products.
+/// How the operands of a product of two activations are rounded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Rounding {
+    /// Each operand rounded to bf16 once: one bf16 product.
+    Bf16,
+    /// Each operand as a bf16 head plus a bf16 remainder: three bf16 products, about 16
+    /// significand bits.
+    Split,
+}
+
+/// A weight `[n × k]` packed in parts for split products: three for [`Rounding::Split`], one
+/// for [`Rounding::Bf16`].
 ///
-/// Memory: `⌈n/16⌉·16 × 3·⌈k/32⌉·32` bf16 values, three times a [`PackedWeight`].
+/// Memory: `⌈n/16⌉·16 × parts·⌈k/32⌉·32` bf16 values, up to three times a [`PackedWeight`].
 pub struct SplitWeight {
     packed: PackedWeight,
     split: Split,
@@ -29,6 +45,7 @@ impl std::fmt::Debug for SplitWeight {
             .field("n", &self.n())
             .field("k", &self.k())
             .field("kind", &self.kind())
+            .field("rounding", &self.rounding())
             .finish()
     }
 }
@@ -42,17 +59,18 @@ impl Drop for SplitWeight {
 impl SplitWeight {
     /// Packs the weight whose output `j` has its `k` inputs at `w[j·row_stride ..][..k]` (a
     /// row-major `[n × k]` matrix when `row_stride == k`, or columns of a wider one), for the
-    /// kernel `kind`. Errors: [`KernelError::Dimension`] when `n` or `k` is 0 or above 2²⁴ or
-    /// `row_stride < k`, [`KernelError::WeightLength`] when `w` ends before the last row does,
-    /// [`KernelError::Unavailable`] when `kind` cannot run here.
+    /// kernel `kind`, in the parts `rounding` asks for. Errors: [`KernelError::Dimension`] when
+    /// `n` or `k` is 0 or above 2²⁴ or `row_stride < k`, [`KernelError::WeightLength`] when `w`
+    /// ends before the last row does, [`KernelError::Unavailable`] when `kind` cannot run here.
     pub fn from_rows(
         w: &[f32],
         row_stride: usize,
         n: usize,
         k: usize,
+        rounding: Rounding,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        Self::pack(Source::F32(Rows::view(w, row_stride)), n, k, kind)
+        Self::pack(Source::F32(Rows::view(w, row_stride)), n, k, rounding, kind)
     }
 
     /// Like [`SplitWeight::from_rows`] for a weight given transposed: input `i`'s `n` outputs at
@@ -63,13 +81,26 @@ impl SplitWeight {
         row_stride: usize,
         n: usize,
         k: usize,
+        rounding: Rounding,
         kind: KernelKind,
     ) -> Result<Self, KernelError> {
-        Self::pack(Source::F32KMajor(Rows::view(wt, row_stride)), n, k, kind)
+        Self::pack(
+            Source::F32KMajor(Rows::view(wt, row_stride)),
+            n,
+            k,
+            rounding,
+            kind,
+        )
     }
 
-    fn pack(source: Source, n: usize, k: usize, kind: KernelKind) -> Result<Self, KernelError> {
-        let split = Split::new(k);
+    fn pack(
+        source: Source,
+        n: usize,
+        k: usize,
+        rounding: Rounding,
+        kind: KernelKind,
+    ) -> Result<Self, KernelError> {
+        let split = Split::new(k, rounding);
         Ok(SplitWeight {
             packed: PackedWeight::pack(source, n, k, Some(split), kind)?,
             split,
@@ -89,6 +120,14 @@ impl SplitWeight {
     /// The kernel the product runs on.
     pub fn kind(&self) -> KernelKind {
         self.packed.kind()
+    }
+
+    /// How the product rounds its operands.
+    pub fn rounding(&self) -> Rounding {
+        match self.split.parts {
+            1 => Rounding::Bf16,
+            _ => Rounding::Split,
+        }
     }
 }
 

@@ -9,8 +9,14 @@ use half::bf16;
 use vla_kernels::{
     available_kernels, best_kernel, detection_report, matmul_bf16,
     matmul_split_columns_on_this_thread, matmul_split_on_this_thread,
-    matmul_split_strided_on_this_thread, KernelError, KernelKind, PackedWeight, SplitWeight,
+    matmul_split_strided_on_this_thread, KernelError, KernelKind, PackedWeight, Rounding,
+    SplitWeight,
 };
+
+/// The bit patterns of `x`, so that equal NaNs and signed zeros compare as what they are.
+fn bits(x: &[f32]) -> Vec<u32> {
+    x.iter().map(|v| v.to_bits()).collect()
+}
 
 /// Small deterministic generator (SplitMix64), so failures reproduce.
 struct Rng(u64);
@@ -335,7 +341,8 @@ fn exact(a: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> (Vec<f64>, Vec<f
 }
 
 #[test]
-fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight() {
+fn split_products_keep_sixteen_bits_and_bf16_rounded_ones_equal_the_plain_product_on_every_kernel()
+{
     let kinds = available_kernels();
     let mut rng = Rng(21);
     // Depths that are and are not whole tiles (each of the three parts is padded to 32), one
@@ -358,22 +365,45 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
                 .map(|((g, w), b)| (f64::from(*g) - w).abs() / b.max(1e-30))
                 .fold(0.0f64, f64::max)
         };
-        for &kind in &kinds {
-            let split = SplitWeight::from_rows(&w, k, n, k, kind).unwrap();
-            assert_eq!((split.n(), split.k(), split.kind()), (n, k, kind));
+        for (&kind, rounding) in kinds
+            .iter()
+            .flat_map(|k| [(k, Rounding::Split), (k, Rounding::Bf16)])
+        {
+            let split = SplitWeight::from_rows(&w, k, n, k, rounding, kind).unwrap();
+            assert_eq!(
+                (split.n(), split.k(), split.kind(), split.rounding()),
+                (n, k, kind, rounding)
+            );
             let mut out = vec![0.0; m * n];
             matmul_split_on_this_thread(&a, m, &split, &mut out, false).unwrap();
-            // The dropped lo·lo term and the rounding of the lo parts: 2^-16 each, relative.
-            let split_err = worst(&out);
-            assert!(
-                split_err < 2f64.powi(-14),
-                "{kind} ({m}, {n}, {k}): {split_err:e}"
-            );
+            let plain = PackedWeight::from_f32(&w, n, k, kind).unwrap();
+            let mut rough = vec![0.0; m * n];
+            matmul_bf16(&a, m, &plain, &mut rough, false).unwrap();
+            let err = worst(&out);
+            match rounding {
+                Rounding::Split => {
+                    // The dropped lo·lo term and the rounding of the lo parts: 2^-16 each,
+                    // relative.
+                    assert!(err < 2f64.powi(-14), "{kind} ({m}, {n}, {k}): {err:e}");
+                    // Plain bf16 products are ~2^-9 off on these operands: the test tells
+                    // them apart.
+                    if k >= 45 {
+                        assert!(worst(&rough) > 16.0 * err, "{kind} ({m}, {n}, {k})");
+                    }
+                }
+                // One part is the plain bf16 product of the same operands, bit for bit.
+                Rounding::Bf16 => assert_eq!(
+                    bits(&out),
+                    bits(&rough),
+                    "{kind} ({m}, {n}, {k}): bf16-rounded product"
+                ),
+            }
+            println!("  {kind} ({m}, {n}, {k}): {rounding:?} {err:.1e}");
             // The same weight given transposed, or as columns of a wider matrix, packs to the
             // same operand.
-            let split_t = SplitWeight::from_k_major_rows(&wt, n, n, k, kind).unwrap();
+            let split_t = SplitWeight::from_k_major_rows(&wt, n, n, k, rounding, kind).unwrap();
             let wide: Vec<f32> = w.chunks(k).flat_map(|r| [r, &[7.0; 3]].concat()).collect();
-            let split_w = SplitWeight::from_rows(&wide, k + 3, n, k, kind).unwrap();
+            let split_w = SplitWeight::from_rows(&wide, k + 3, n, k, rounding, kind).unwrap();
             let mut out_w = vec![0.0; m * n];
             matmul_split_on_this_thread(&a, m, &split_w, &mut out_w, false).unwrap();
             assert_eq!(
@@ -423,21 +453,10 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
                     "{kind}: {s} vs {b} + {o}"
                 );
             }
-            // Plain bf16 products are ~2^-9 off on these operands: the test tells them apart.
-            let plain = PackedWeight::from_f32(&w, n, k, kind).unwrap();
-            let mut rough = vec![0.0; m * n];
-            matmul_bf16(&a, m, &plain, &mut rough, false).unwrap();
-            if k >= 45 {
-                assert!(worst(&rough) > 16.0 * split_err, "{kind} ({m}, {n}, {k})");
-            }
-            println!(
-                "  {kind} ({m}, {n}, {k}): split {split_err:.1e}, bf16 {:.1e}",
-                worst(&rough)
-            );
         }
     }
     let mut out = vec![0.0; 3];
-    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, best_kernel()).unwrap();
+    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, Rounding::Split, best_kernel()).unwrap();
     assert!(matches!(
         matmul_split_on_this_thread(&[1.0; 3], 1, &w, &mut out, false),
         Err(KernelError::ActivationLength { .. })
@@ -453,14 +472,14 @@ fn split_products_keep_sixteen_bits_on_every_kernel_where_plain_bf16_keeps_eight
     }
     // Rows that overlap, or a view that ends before its last row, are typed errors.
     assert!(matches!(
-        SplitWeight::from_rows(&[1.0; 6], 1, 3, 2, best_kernel()),
+        SplitWeight::from_rows(&[1.0; 6], 1, 3, 2, Rounding::Split, best_kernel()),
         Err(KernelError::Dimension {
             name: "row stride",
             ..
         })
     ));
     assert!(matches!(
-        SplitWeight::from_k_major_rows(&[1.0; 6], 4, 3, 2, best_kernel()),
+        SplitWeight::from_k_major_rows(&[1.0; 6], 4, 3, 2, Rounding::Split, best_kernel()),
         Err(KernelError::WeightLength {
             expected: 7,
             actual: 6,
@@ -486,8 +505,12 @@ fn strided_split_products_read_columns_of_a_wider_matrix_in_place() {
             .chunks_exact(wide)
             .flat_map(|row| row[first..first + k].iter().copied())
             .collect();
-        for &kind in &available_kernels() {
-            let split = SplitWeight::from_rows(&w, k, n, k, kind).unwrap();
+        let kinds = available_kernels();
+        for (&kind, rounding) in kinds
+            .iter()
+            .flat_map(|k| [(k, Rounding::Split), (k, Rounding::Bf16)])
+        {
+            let split = SplitWeight::from_rows(&w, k, n, k, rounding, kind).unwrap();
             for accumulate in [false, true] {
                 let mut want = base.clone();
                 matmul_split_on_this_thread(&gathered, m, &split, &mut want, accumulate).unwrap();
@@ -496,14 +519,14 @@ fn strided_split_products_read_columns_of_a_wider_matrix_in_place() {
                 matmul_split_strided_on_this_thread(view, wide, m, &split, &mut got, accumulate)
                     .unwrap();
                 assert_eq!(
-                    got.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                    want.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
-                    "{kind} m={m} k={k} n={n} stride {wide} from column {first}, accumulate={accumulate}"
+                    bits(&got),
+                    bits(&want),
+                    "{kind} {rounding:?} m={m} k={k} n={n} stride {wide} from column {first}, accumulate={accumulate}"
                 );
             }
         }
     }
-    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, best_kernel()).unwrap();
+    let w = SplitWeight::from_rows(&[1.0; 6], 2, 3, 2, Rounding::Split, best_kernel()).unwrap();
     let mut out = vec![5.0; 2 * 3];
     assert_eq!(
         matmul_split_strided_on_this_thread(&[1.0; 5], 4, 2, &w, &mut out, false).unwrap_err(),
