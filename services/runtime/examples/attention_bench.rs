@@ -1,11 +1,14 @@
-//! Attention alone, f32 products against split-bf16 ones, on Foundry-VLA-1.7B's two long shapes.
+//! Attention alone, f32 products against split-bf16 and plain bf16 ones, on Foundry-VLA-1.7B's two
+//! long shapes.
 //!
 //! Run: `cargo run --release -p vla-runtime --example attention_bench`
 //!
 //! The ViT's (8 images of 256 patches, 12 heads of 64, bidirectional) and the LLM's (one prompt
 //! of 560 tokens, 16 heads of 128, causal) attention over one layer's fused q/k/v rows, on the
 //! process's rayon pool. Prints the best time of several runs for each kind of products and
-//! their ratio, measured in the same run. Split bf16 needs AMX; elsewhere only f32 runs.
+//! their ratio to f32, measured in the same run. Split bf16 needs AMX and is skipped elsewhere;
+//! plain bf16 runs on the best bf16 kernel here (the ViT's products; the LLM's shape is timed
+//! too, for comparison).
 
 use std::time::Instant;
 
@@ -33,7 +36,11 @@ fn main() {
     ];
     let split = Products::for_kernel(Some(KernelKind::Amx));
     let amx = vla_kernels_available();
-    println!("rayon threads: {}", rayon::current_num_threads());
+    let best = vla_runtime::precision::available_kernels()[0];
+    println!(
+        "rayon threads: {}, best bf16 kernel {best}",
+        rayon::current_num_threads()
+    );
     for (name, sequences, len, heads, head_dim, mask) in shapes {
         let width = heads * head_dim;
         let rows = sequences * len;
@@ -74,15 +81,20 @@ fn main() {
             best * 1e3
         };
         let f32_ms = time(Products::F32);
-        if amx {
+        let bf16_ms = time(Products::bf16_on(Some(best)));
+        let split = if amx {
             let split_ms = time(split);
-            println!(
-                "{name}: f32 {f32_ms:.2} ms, split bf16 {split_ms:.2} ms ({:.2}× f32)",
+            format!(
+                "split bf16 {split_ms:.2} ms ({:.2}× f32)",
                 f32_ms / split_ms
-            );
+            )
         } else {
-            println!("{name}: f32 {f32_ms:.2} ms (no AMX: split bf16 not run)");
-        }
+            "split bf16 not run (no AMX)".to_string()
+        };
+        println!(
+            "{name}: f32 {f32_ms:.2} ms, {split}, plain bf16 {bf16_ms:.2} ms ({:.2}× f32)",
+            f32_ms / bf16_ms
+        );
     }
 }
 

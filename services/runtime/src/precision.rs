@@ -9,12 +9,12 @@
 //! the operations torch's CPU autocast runs in bf16 — Linear and the patch convolution — multiply
 //! bf16-rounded activations by bf16 weights with f32 accumulation. Everything autocast leaves in
 //! f32 stays f32 here: LayerNorm, softmax, activation functions, the residual streams, the
-//! sampler state, embedding lookups and the time table. The attention products stay f32 too,
-//! except on AMX, where the long sequences' ones are split-bf16 products of about 16
-//! significand bits ([`Products`](crate::layers::attention::Products)), 256 times closer to f32
-//! than a bf16 product. Linear outputs and
-//! biases stay f32 too (torch rounds them to bf16), so this path sits closer to the fp32
-//! reference than torch's own autocast does. Both precisions compute the activations (GELU,
+//! sampler state, embedding lookups and the time table. Attention's two products over long
+//! sequences are bf16 ones, as under autocast: plain bf16 products on the stage's kernel in
+//! Foundry-VLA, and on AMX split-bf16 products of about 16 significand bits in the VAT, whose
+//! golden drift plain ones doubled ([`Products`](crate::layers::attention::Products)); short
+//! sequences' attention is f32. Linear outputs and biases stay f32 (torch rounds them to bf16),
+//! so this path sits closer to the fp32 reference than torch's own autocast does. Both precisions compute the activations (GELU,
 //! SiLU), the softmax and LayerNorm the same way, in f32 with the vectorised forms of
 //! [`layers::fastmath`](crate::layers::fastmath). `F32` is the default everywhere.
 //!

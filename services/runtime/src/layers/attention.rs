@@ -13,9 +13,9 @@
 //! Inputs are strided row views (`[rows, stride]`, heads at `offset + h·d`), so the fused `qkv`
 //! projection output is read in place. Scores, softmax and outputs are f32 in both precisions
 //! (the softmax is the vectorised one of [`fastmath`]); what [`Products`] chooses is how the long
-//! schedule's two products are computed: on faer in f32, or, for bf16 models on AMX, as
-//! split-bf16 products that keep about 16 significand bits (plain bf16 operands here moved the
-//! tiny golden sets' bf16 actions past the reference's own autocast drift).
+//! schedule's two products are computed: on faer in f32; as plain bf16 products on a bf16
+//! kernel, as the reference's autocast computes them (Foundry-VLA's bf16 stages); or on AMX as
+//! split-bf16 products that keep about 16 significand bits (the VAT's bf16 stage).
 //!
 //! Every sequence is one rayon task, with one of two schedules chosen by its own length (never
 //! by what it is batched with, so batching leaves results bit-identical):
@@ -37,7 +37,7 @@ use rayon::prelude::*;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use vla_kernels::{
-    matmul_split_columns_on_this_thread, matmul_split_strided_on_this_thread, KernelKind,
+    matmul_split_columns_on_this_thread, matmul_split_strided_on_this_thread, KernelKind, Rounding,
     SplitWeight,
 };
 
@@ -67,6 +67,12 @@ pub enum Products {
     /// LLM's, where the causal mask cuts the keys into 64-key chunks. Runs as
     /// [`Products::F32`] where AMX is missing.
     SplitBf16,
+    /// Every operand (the queries, keys, softmax weights and values) rounded to bf16 once, one
+    /// bf16 product with f32 accumulation on the given kernel: what torch's bf16 autocast does
+    /// with attention's bf16 operands, for a third of the split products' work (see
+    /// [`Products::bf16_on`]). One layer's attention on AMX (`attention_bench`, same runs):
+    /// 4.6–4.9 ms against 6.8–7.1 split on the ViT's, 3.0–3.3 against 5.5–5.7 on the LLM's.
+    Bf16(KernelKind),
 }
 
 impl Products {
@@ -80,14 +86,29 @@ impl Products {
         }
     }
 
+    /// Plain bf16 products on `kernel` for a stage whose Linear layers run there (`None`, f32
+    /// precision: f32 products); Foundry-VLA's stages use them. Against split products, the
+    /// golden sets' bf16 actions moved from 0.69/0.67/0.90 to 0.64/0.72/0.90 of the reference's
+    /// own autocast drift (real geometry, tiny causal, tiny bidirectional; the bound is 2), and
+    /// every kernel computes the same rounded products, where split ones need AMX. The VAT keeps
+    /// split products: plain ones in its attention moved it from 0.53 to 1.11 of its drift.
+    pub fn bf16_on(kernel: Option<KernelKind>) -> Self {
+        kernel.map_or(Products::F32, Products::Bf16)
+    }
+
     /// These products where they can run for heads of width `head_dim`, else f32: split bf16
-    /// needs AMX on this machine and a non-empty head.
+    /// needs AMX on this machine and a non-empty head, plain bf16 an available kernel.
     fn usable(self, head_dim: usize) -> Self {
         match self {
             Products::SplitBf16
                 if head_dim > 0 && vla_kernels::best_kernel() == KernelKind::Amx =>
             {
                 Products::SplitBf16
+            }
+            Products::Bf16(kind)
+                if head_dim > 0 && vla_kernels::available_kernels().contains(&kind) =>
+            {
+                Products::Bf16(kind)
             }
             _ => Products::F32,
         }
@@ -194,7 +215,17 @@ pub fn attention_into(
                 };
                 match products {
                     Products::F32 => head_attention(q, k, v, head, &columns),
-                    Products::SplitBf16 => head_attention_split(q, k, v, head, &columns),
+                    Products::SplitBf16 => head_attention_bf16(
+                        q,
+                        k,
+                        v,
+                        head,
+                        &columns,
+                        (Rounding::Split, KernelKind::Amx),
+                    ),
+                    Products::Bf16(kind) => {
+                        head_attention_bf16(q, k, v, head, &columns, (Rounding::Bf16, kind))
+                    }
                 }
             });
         }
@@ -505,8 +536,8 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColu
     })
 }
 
-/// One head of one long segment on the AMX kernel with split bf16 operands ([`Products`],
-/// [`vla_kernels::SplitWeight`]).
+/// One head of one long segment on a bf16 kernel, its operands rounded as `rounding` says
+/// ([`Products`], [`vla_kernels::SplitWeight`]).
 ///
 /// Each head's keys and values are packed once per layer, as the weights of the `q·kᵀ` and
 /// `p·v` products. The keys are one weight; a query block multiplies the prefix of them it may
@@ -517,7 +548,14 @@ fn head_attention(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColu
 /// them with (the kernel's rows are independent and its summation order does not depend on
 /// their number), which keeps the traced and serving paths and batching bit-identical as on
 /// faer.
-fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &HeadColumns<'_>) {
+fn head_attention_bf16(
+    q: RowView,
+    k: RowView,
+    v: RowView,
+    head: Head,
+    out: &HeadColumns<'_>,
+    (rounding, kind): (Rounding, KernelKind),
+) {
     let Head {
         seg, col, head_dim, ..
     } = head;
@@ -527,7 +565,8 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &He
         k.stride,
         lk,
         d,
-        KernelKind::Amx,
+        rounding,
+        kind,
     )
     .expect(SPLIT_SHAPES);
     let chunk = match head.mask {
@@ -538,7 +577,7 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &He
         .map(|c| {
             let len = chunk.min(lk - c * chunk);
             let values = v.starting_at(seg.k_start + c * chunk, col);
-            SplitWeight::from_k_major_rows(values, v.stride, d, len, KernelKind::Amx)
+            SplitWeight::from_k_major_rows(values, v.stride, d, len, rounding, kind)
                 .expect(SPLIT_SHAPES)
         })
         .collect();
@@ -592,8 +631,8 @@ fn head_attention_split(q: RowView, k: RowView, v: RowView, head: Head, out: &He
     })
 }
 
-/// Why the split products cannot fail: [`Products::usable`] lets them run only where AMX does
-/// and on non-empty heads, a chunk's keys and the head width are far inside the kernels' limits,
+/// Why the split products cannot fail: [`Products::usable`] lets them run only on a kernel that
+/// runs here and on non-empty heads, a chunk's keys and the head width are far inside the kernels' limits,
 /// and every operand is sized from the same `rows`, chunk length and head width.
 const SPLIT_SHAPES: &str = "split attention operands are sized by construction";
 
@@ -675,15 +714,22 @@ mod tests {
             .collect()
     }
 
-    /// Every kind of products that can run here: f32 always, split bf16 where AMX does (a
-    /// machine without it says so and checks f32 alone).
+    /// Every kind of products that can run here: f32 always, plain bf16 on every available
+    /// kernel, split bf16 where AMX runs (a machine without it says so).
     fn every_products() -> Vec<Products> {
-        let split = Products::SplitBf16.usable(1);
-        if split == Products::F32 {
-            println!("no AMX here: split-bf16 attention falls back to f32 and is not compared");
-            return vec![Products::F32];
+        let mut all = vec![Products::F32];
+        all.extend(
+            vla_kernels::available_kernels()
+                .into_iter()
+                .map(Products::Bf16),
+        );
+        match Products::SplitBf16.usable(1) {
+            Products::F32 => {
+                println!("no AMX here: split-bf16 attention falls back to f32 and is not compared")
+            }
+            split => all.push(split),
         }
-        vec![Products::F32, split]
+        all
     }
 
     #[test]
@@ -694,7 +740,8 @@ mod tests {
         // partial key chunk; 600 keys at the LLM's head width: ten).
         for products in every_products() {
             // Split bf16 keeps ~16 significand bits: it misses the definition by ~1e-5 here,
-            // plain bf16 products (no `lo` parts) by ~3e-3.
+            // plain bf16 products (no `lo` parts) by ~3e-3; at least 1e-4, which tells them
+            // from f32.
             let mut worst = 0.0f32;
             for (lk, d) in [
                 (7, 4),
@@ -711,6 +758,7 @@ mod tests {
                 let tolerance = match products {
                     Products::F32 => 1e-5,
                     Products::SplitBf16 => 1e-4,
+                    Products::Bf16(_) => 2e-2,
                 };
                 // More queries than keys (the first 20 see none) only on the long schedule.
                 let extra: &[(usize, bool)] = if lk > DIRECT_KEYS {
@@ -747,6 +795,9 @@ mod tests {
                 }
             }
             println!("{products:?}: worst |error| {worst:e}");
+            if matches!(products, Products::Bf16(_)) {
+                assert!(worst > 1e-4, "{products:?} rounded nothing: {worst:e}");
+            }
         }
     }
 

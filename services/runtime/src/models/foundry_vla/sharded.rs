@@ -224,7 +224,7 @@ impl ShardedTransformer {
                 n_rows,
                 scratch.qkv.sized(n_rows * 3 * width),
             );
-            let products = Products::for_kernel(shard.in_proj.kernel());
+            let products = Products::bf16_on(shard.in_proj.kernel());
             attend(&self.cfg, &layer.rope, shard.heads, rows, products, scratch);
             shard.out_proj.forward_into(
                 scratch.attn.get(q_rows * width),

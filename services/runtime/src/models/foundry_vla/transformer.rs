@@ -182,7 +182,7 @@ impl Transformer {
             scratch.qkv.sized(n_rows * 3 * d),
         );
         let n = rows.q_rows * d;
-        let products = Products::for_kernel(block.in_proj.kernel());
+        let products = Products::bf16_on(block.in_proj.kernel());
         attend(
             &self.cfg,
             &block.rope,

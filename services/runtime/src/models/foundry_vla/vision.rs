@@ -84,7 +84,7 @@ impl VitBlock {
             cfg.heads,
             d / cfg.heads,
             AttentionMask::Bidirectional,
-            Products::for_kernel(self.qkv.kernel()),
+            Products::bf16_on(self.qkv.kernel()),
             scratch.attn.sized(rows * d),
         );
         let product = scratch.out.sized(rows * d);
