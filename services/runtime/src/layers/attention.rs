@@ -446,7 +446,8 @@ impl<'a> HeadColumns<'a> {
     }
 
     /// Row `i0 + r`, columns `col..col + head_dim` ← `block` row `r` divided by `sums[r]`; a
-    /// row that sees no key has zero weights and stays zero.
+    /// row that sees no key has zero weights and stays zero. The block is normalised in place
+    /// first, in one pass.
     ///
     /// # Safety
     /// During the parallel region over the segment's heads, no other task touches columns
@@ -456,19 +457,13 @@ impl<'a> HeadColumns<'a> {
         i0: usize,
         col: usize,
         head_dim: usize,
-        block: &[f32],
+        block: &mut [f32],
         sums: &[f32],
     ) {
-        for (r, (values, &sum)) in block.chunks_exact(head_dim).zip(sums).enumerate() {
-            let write = |out: &mut [f32]| {
-                if sum > 0.0 {
-                    fastmath::scaled_into(out, values, 1.0 / sum);
-                } else {
-                    out.copy_from_slice(values);
-                }
-            };
+        fastmath::rows_divided(block, head_dim, sums);
+        for (r, values) in block.chunks_exact(head_dim).enumerate() {
             // SAFETY: forwarded contract.
-            unsafe { self.store_row(i0 + r, col, head_dim, write) };
+            unsafe { self.store_row(i0 + r, col, head_dim, |out| out.copy_from_slice(values)) };
         }
     }
 }
@@ -596,10 +591,8 @@ fn head_attention_bf16(
             }
             let rows = i1 - i0;
             queries.resize(rows * d, 0.0);
-            for (i, scaled) in (i0..i1).zip(queries.chunks_exact_mut(d)) {
-                let at = (seg.q_start + i) * q.stride + q.offset + col;
-                fastmath::scaled_into(scaled, &q.data[at..at + d], head.scale);
-            }
+            let first = (seg.q_start + i0) * q.stride + q.offset + col;
+            fastmath::scaled_rows_into(queries, d, &q.data[first..], q.stride, head.scale);
             // Scores keep a row stride of all the keys; a block fills the prefix it sees. Both
             // buffers start on a cache line, so that the kernel stores its finished tiles
             // straight into them (and loads the block's back when summing over value chunks);

@@ -14,11 +14,12 @@
 //! vision pass (`expm1f`/`tanhf`/`expf` in the profile) and most of a bf16 one.
 //!
 //! Every function is branch-free per element, so LLVM vectorises the loops; each loop is compiled
-//! twice, for AVX-512 and for the baseline target, and the AVX-512 copy is chosen at run time
-//! when the CPU has it. Both copies perform the same IEEE operations in the same order (no fused
-//! multiply-add is introduced), so the two give identical results. The one exception is
-//! [`ShortRows`], an attention row written with AVX-512 intrinsics, which exists only on
-//! machines that have them.
+//! three times, for AVX-512, for AVX2 with FMA and for the baseline target, and the best copy
+//! the CPU can run is chosen at run time. All copies perform the same IEEE operations in the same
+//! order, so they give identical results: the exponential's fused multiply-adds are `mul_add`,
+//! one rounding each in every copy (FMA instructions in the first two, the C library's `fmaf`
+//! in the baseline one, which only CPUs older than AVX2 run). [`ShortRows`], an attention row
+//! written with AVX-512 intrinsics, exists only on machines that have them.
 
 use rayon::prelude::*;
 
@@ -40,14 +41,16 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let t = x * LOG2E + ROUND_MAGIC;
+    let t = x.mul_add(LOG2E, ROUND_MAGIC);
     let n = t - ROUND_MAGIC;
-    let r = (x - n * LN2_HI) - n * LN2_LO;
-    // Taylor series to r⁶ on |r| ≤ ln2/2: truncation below 1.2e-7 relative.
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, x));
+    // Taylor series to r⁶ on |r| ≤ ln2/2 (truncation below 1.2e-7 relative), by Horner's rule in
+    // fused multiply-adds: a third fewer operations than separate products and sums, and the
+    // softmax, GELU and SiLU all spend most of their time here.
+    let mut p = 1.0f32 / 720.0;
+    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
+        p = p.mul_add(r, c);
+    }
     // n + 127 in the exponent field; t's low mantissa bits hold n (t = 1.5·2²³ + n).
     let biased = (t.to_bits() as i32).wrapping_sub(0x4B40_0000) + 127;
     p * f32::from_bits((biased << 23) as u32)
@@ -90,8 +93,8 @@ fn gelu_erf1(u: f32) -> f32 {
     0.5 * u * (1.0 + erf(u * std::f32::consts::FRAC_1_SQRT_2))
 }
 
-/// Compiles `$body` (a function of slices, generic code inlined into it) once for AVX-512 and
-/// once for the baseline, and runs the AVX-512 copy where the CPU has it.
+/// Compiles `$body` (a function of slices, generic code inlined into it) for AVX-512, for AVX2
+/// with FMA and for the baseline, and runs the best copy the CPU has.
 macro_rules! multiversion {
     ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
         $(#[$doc])*
@@ -100,16 +103,26 @@ macro_rules! multiversion {
             fn inner($($arg: $ty),*) $(-> $ret)? $body
             #[cfg(target_arch = "x86_64")]
             {
-                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2")]
+                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
                 unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
                     inner($($arg),*)
                 }
-                if std::arch::is_x86_feature_detected!("avx512f")
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn fused($($arg: $ty),*) $(-> $ret)? {
+                    inner($($arg),*)
+                }
+                let fma = std::arch::is_x86_feature_detected!("fma");
+                if fma
+                    && std::arch::is_x86_feature_detected!("avx512f")
                     && std::arch::is_x86_feature_detected!("avx512vl")
                     && std::arch::is_x86_feature_detected!("avx512dq")
                 {
                     // SAFETY: the CPU has every feature `wide` is compiled for (checked above).
                     return unsafe { wide($($arg),*) };
+                }
+                if fma && std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: as above, for `fused`.
+                    return unsafe { fused($($arg),*) };
                 }
             }
             inner($($arg),*)
@@ -146,11 +159,31 @@ multiversion! {
 }
 
 multiversion! {
-    /// `out = factor · x`, elementwise (attention's queries scaled, its outputs divided by
-    /// their softmax sums).
-    fn scaled_into(out: &mut [f32], x: &[f32], factor: f32) {
-        for (o, &v) in out.iter_mut().zip(x) {
-            *o = v * factor;
+    /// `out`'s rows (its length in whole rows of `width`) ← `factor ·` rows of `x` that start
+    /// `x_stride` values apart, from `x[0]` on (a block of attention's queries, scaled, read
+    /// from the fused q/k/v rows). One call per block, not per row: per row, the dispatch cost
+    /// more than the 64 or 128 multiplies.
+    fn scaled_rows_into(out: &mut [f32], width: usize, x: &[f32], x_stride: usize, factor: f32) {
+        for (r, o) in out.chunks_exact_mut(width).enumerate() {
+            for (o, &v) in o.iter_mut().zip(&x[r * x_stride..r * x_stride + width]) {
+                *o = v * factor;
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// Row `r` of `rows` (rows of `width`) times `1 / sums[r]` in place, where that sum is
+    /// positive (attention's outputs normalised by their softmax sums; a row with no weights
+    /// stays as it is).
+    fn rows_divided(rows: &mut [f32], width: usize, sums: &[f32]) {
+        for (row, &sum) in rows.chunks_exact_mut(width).zip(sums) {
+            if sum > 0.0 {
+                let inv = 1.0 / sum;
+                for x in row.iter_mut() {
+                    *x *= inv;
+                }
+            }
         }
     }
 }
@@ -502,8 +535,8 @@ mod short_row {
         }
     }
 
-    /// [`super::exp`] on 16 lanes (with fused multiply-adds; lanes of −∞ give the clamp's
-    /// tiny value, which the caller masks).
+    /// [`super::exp`] on 16 lanes, the same operations (lanes of −∞ give the clamp's tiny
+    /// value, which the caller masks).
     #[target_feature(enable = "avx512f")]
     fn exp(x: __m512) -> __m512 {
         let x = _mm512_min_ps(
