@@ -446,8 +446,7 @@ impl<'a> HeadColumns<'a> {
     }
 
     /// Row `i0 + r`, columns `col..col + head_dim` ← `block` row `r` divided by `sums[r]`; a
-    /// row that sees no key has zero weights and stays zero. The block is normalised in place
-    /// first, in one pass.
+    /// row that sees no key has zero weights and stays zero.
     ///
     /// # Safety
     /// During the parallel region over the segment's heads, no other task touches columns
@@ -457,14 +456,25 @@ impl<'a> HeadColumns<'a> {
         i0: usize,
         col: usize,
         head_dim: usize,
-        block: &mut [f32],
+        block: &[f32],
         sums: &[f32],
     ) {
-        fastmath::rows_divided(block, head_dim, sums);
-        for (r, values) in block.chunks_exact(head_dim).enumerate() {
-            // SAFETY: forwarded contract.
-            unsafe { self.store_row(i0 + r, col, head_dim, |out| out.copy_from_slice(values)) };
+        let rows = block.len() / head_dim;
+        if rows == 0 {
+            return;
         }
+        let first = i0 * self.width + col;
+        // A violated segment layout would write outside the rows: refuse it outright.
+        assert!(
+            first + (rows - 1) * self.width + head_dim <= self.len
+                && col + head_dim <= self.width
+                && sums.len() >= rows
+        );
+        // SAFETY: every row's columns lie inside the segment's rows (checked above) and belong
+        // to the calling head alone (the caller's contract).
+        unsafe {
+            fastmath::rows_divided_into(self.rows.add(first), self.width, block, head_dim, sums)
+        };
     }
 }
 

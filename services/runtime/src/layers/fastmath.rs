@@ -94,40 +94,65 @@ fn gelu_erf1(u: f32) -> f32 {
 }
 
 /// Compiles `$body` (a function of slices, generic code inlined into it) for AVX-512, for AVX2
-/// with FMA and for the baseline, and runs the best copy the CPU has.
+/// with FMA and for the baseline, and runs the best copy the CPU has. An `unsafe fn` keeps its
+/// callers' contract (for bodies that write through raw pointers).
 macro_rules! multiversion {
     ($(#[$doc:meta])* fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
         $(#[$doc])*
         pub fn $name($($arg: $ty),*) $(-> $ret)? {
             #[inline(always)]
             fn inner($($arg: $ty),*) $(-> $ret)? $body
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
-                unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
-                    inner($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn fused($($arg: $ty),*) $(-> $ret)? {
-                    inner($($arg),*)
-                }
-                let fma = std::arch::is_x86_feature_detected!("fma");
-                if fma
-                    && std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                {
-                    // SAFETY: the CPU has every feature `wide` is compiled for (checked above).
-                    return unsafe { wide($($arg),*) };
-                }
-                if fma && std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: as above, for `fused`.
-                    return unsafe { fused($($arg),*) };
-                }
-            }
-            inner($($arg),*)
+            // SAFETY: `inner` is safe; the copies only add target features that `best_copy!`
+            // checks before it calls them.
+            unsafe { best_copy!(inner, $($arg: $ty),* $(=> $ret)?) }
         }
     };
+    ($(#[$doc:meta])* unsafe fn $name:ident($($arg:ident: $ty:ty),*) $(-> $ret:ty)? $body:block) => {
+        $(#[$doc])*
+        pub unsafe fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            unsafe fn inner($($arg: $ty),*) $(-> $ret)? $body
+            // SAFETY: the caller's contract, forwarded; the copies as above.
+            unsafe { best_copy!(inner, $($arg: $ty),* $(=> $ret)?) }
+        }
+    };
+}
+
+/// The dispatch of [`multiversion!`]: `inner` compiled into each copy, the best one the CPU
+/// runs called with the arguments.
+macro_rules! best_copy {
+    ($inner:ident, $($arg:ident: $ty:ty),* $(=> $ret:ty)?) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f,avx512vl,avx512dq,avx2,fma")]
+            unsafe fn wide($($arg: $ty),*) $(-> $ret)? {
+                // SAFETY: forwarded from the copy's caller.
+                #[allow(unused_unsafe)]
+                unsafe { $inner($($arg),*) }
+            }
+            #[target_feature(enable = "avx2,fma")]
+            unsafe fn fused($($arg: $ty),*) $(-> $ret)? {
+                // SAFETY: as for `wide`.
+                #[allow(unused_unsafe)]
+                unsafe { $inner($($arg),*) }
+            }
+            let fma = std::arch::is_x86_feature_detected!("fma");
+            if fma
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512vl")
+                && std::arch::is_x86_feature_detected!("avx512dq")
+            {
+                // The CPU has every feature `wide` is compiled for (checked above).
+                return wide($($arg),*);
+            }
+            if fma && std::arch::is_x86_feature_detected!("avx2") {
+                // As above, for `fused`.
+                return fused($($arg),*);
+            }
+        }
+        #[allow(unused_unsafe)]
+        unsafe { $inner($($arg),*) }
+    }};
 }
 
 multiversion! {
@@ -173,16 +198,27 @@ multiversion! {
 }
 
 multiversion! {
-    /// Row `r` of `rows` (rows of `width`) times `1 / sums[r]` in place, where that sum is
-    /// positive (attention's outputs normalised by their softmax sums; a row with no weights
-    /// stays as it is).
-    fn rows_divided(rows: &mut [f32], width: usize, sums: &[f32]) {
-        for (row, &sum) in rows.chunks_exact_mut(width).zip(sums) {
-            if sum > 0.0 {
-                let inv = 1.0 / sum;
-                for x in row.iter_mut() {
-                    *x *= inv;
-                }
+    /// Row `r` of `block` (rows of `width`) times `1 / sums[r]`, where that sum is positive
+    /// (a row with no weights is zero and stays so), written to the `width` floats from
+    /// `out + r·out_stride` on: attention's outputs normalised by their softmax sums and stored
+    /// into their head's columns, one call per block.
+    ///
+    /// # Safety
+    /// For every row `r` of `block`, `out + r·out_stride` must be valid for writes of `width`
+    /// floats that no other thread reads or writes during the call.
+    unsafe fn rows_divided_into(
+        out: *mut f32,
+        out_stride: usize,
+        block: &[f32],
+        width: usize,
+        sums: &[f32]
+    ) {
+        for (r, (row, &sum)) in block.chunks_exact(width).zip(sums).enumerate() {
+            let inv = if sum > 0.0 { 1.0 / sum } else { 1.0 };
+            // SAFETY: the caller's contract.
+            let out = unsafe { std::slice::from_raw_parts_mut(out.add(r * out_stride), width) };
+            for (o, &x) in out.iter_mut().zip(row) {
+                *o = x * inv;
             }
         }
     }
