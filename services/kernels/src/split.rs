@@ -8,12 +8,13 @@
 //! are one product over a threefold reduction: the weight is packed once as `[hi | hi | lo]` and
 //! each row of `a` converted as `[hi | lo | hi]` (each part padded to 32), so a split product
 //! costs three bf16 products and no extra pass. On AMX that is still several times faster than
-//! f32 FMAs; attention uses it for `q·kᵀ` and `p·v`, where plain bf16 would be too coarse.
+//! f32 FMAs; the VAT's attention uses it for `q·kᵀ` and `p·v`, where plain bf16 moved its
+//! actions further from the reference.
 //!
 //! The same weights and products come with one part instead of three ([`Rounding::Bf16`]):
 //! `hi_a·hi_w` alone, each operand rounded to bf16 once, which is how torch's bf16 autocast
-//! multiplies attention's operands. It costs a third of the split product and runs on every
-//! bf16 kernel.
+//! multiplies attention's operands (Foundry-VLA's attention). It costs a third of the split
+//! product and runs on every bf16 kernel.
 
 use crate::pack::{PackedWeight, Rows, Source, Split, STRIP};
 use crate::{

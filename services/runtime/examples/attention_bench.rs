@@ -6,9 +6,8 @@
 //! The ViT's (8 images of 256 patches, 12 heads of 64, bidirectional) and the LLM's (one prompt
 //! of 560 tokens, 16 heads of 128, causal) attention over one layer's fused q/k/v rows, on the
 //! process's rayon pool. Prints the best time of several runs for each kind of products and
-//! their ratio to f32, measured in the same run. Split bf16 needs AMX and is skipped elsewhere;
-//! plain bf16 runs on the best bf16 kernel here (the ViT's products; the LLM's shape is timed
-//! too, for comparison).
+//! their ratio to f32, measured in the same run. Plain bf16 (what Foundry-VLA's bf16 stages run)
+//! uses the best bf16 kernel here; split bf16 (the VAT's) needs AMX and is skipped elsewhere.
 
 use std::time::Instant;
 

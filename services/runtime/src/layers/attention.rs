@@ -71,7 +71,8 @@ pub enum Products {
     /// bf16 product with f32 accumulation on the given kernel: what torch's bf16 autocast does
     /// with attention's bf16 operands, for a third of the split products' work (see
     /// [`Products::bf16_on`]). One layer's attention on AMX (`attention_bench`, same runs):
-    /// 4.6–4.9 ms against 6.8–7.1 split on the ViT's, 3.0–3.3 against 5.5–5.7 on the LLM's.
+    /// 3.6–3.75 ms against 5.6 split and 8.25 f32 on the ViT's, 2.6–2.7 against 4.5–4.6 split
+    /// and 7.1 f32 on the LLM's.
     Bf16(KernelKind),
 }
 
@@ -635,8 +636,8 @@ fn head_attention_bf16(
 }
 
 /// Why the split products cannot fail: [`Products::usable`] lets them run only on a kernel that
-/// runs here and on non-empty heads, a chunk's keys and the head width are far inside the kernels' limits,
-/// and every operand is sized from the same `rows`, chunk length and head width.
+/// runs here and on non-empty heads, a chunk's keys and the head width are far inside the
+/// kernels' limits, and every operand is sized from the same `rows`, chunk length and head width.
 const SPLIT_SHAPES: &str = "split attention operands are sized by construction";
 
 /// `out[m × n] = alpha · a[m × k] · b[k × n]` on this thread, every row computed the same way

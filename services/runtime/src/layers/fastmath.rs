@@ -17,9 +17,10 @@
 //! three times, for AVX-512, for AVX2 with FMA and for the baseline target, and the best copy
 //! the CPU can run is chosen at run time. All copies perform the same IEEE operations in the same
 //! order, so they give identical results: the exponential's fused multiply-adds are `mul_add`,
-//! one rounding each in every copy (FMA instructions in the first two, the C library's `fmaf`
-//! in the baseline one, which only CPUs older than AVX2 run). [`ShortRows`], an attention row
-//! written with AVX-512 intrinsics, exists only on machines that have them.
+//! one rounding each in every copy (an FMA instruction where the target has one, the C
+//! library's `fmaf` in the baseline copy on x86, which only CPUs without AVX2 and FMA run).
+//! [`ShortRows`], an attention row written with AVX-512 intrinsics, exists only on machines
+//! that have them.
 
 use rayon::prelude::*;
 
