@@ -267,6 +267,9 @@ unsafe fn compute_block(
     };
     let row_pairs = row_tiles.div_ceil(2);
     let prefetching = row_pairs >= PREFETCH_MIN_ROW_PAIRS;
+    // A product that does not accumulate starts its C tiles from the weight's bias (each tile's
+    // 16 rows loaded from the same 64 bytes), or from zero without one.
+    let bias = if accumulate { None } else { w.bias() };
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         let block = CTiles::accumulator(acc, ne - nb);
@@ -341,6 +344,8 @@ unsafe fn compute_block(
                         }
                     };
                     let ops = Micro {
+                        bias: bias
+                            .map_or(std::ptr::null(), |b| b.as_ptr().wrapping_add(sj * STRIP)),
                         prefetch: [prefetch_from(next_strip), prefetch_from(next_strip + 1)],
                         prefetch_lines: (pf_t1 - pf_t0) * TILE_BYTES / TILE_ROW_BYTES,
                         a0,
@@ -374,7 +379,8 @@ unsafe fn compute_block(
                     // flags enable, and so do the C and store tiles (in the accumulator: 1 KiB each,
                     // 64-byte aligned; or in `out`: whole tiles of rows below
                     // `16 · final_in_out_tiles`, inside this call's strips). The prefetch runs are
-                    // k-tiles of strips below `s1`, inside the packed weight.
+                    // k-tiles of strips below `s1`, inside the packed weight; the bias holds 16
+                    // values for every strip of the weight.
                     unsafe {
                         match (two_rows, two_cols) {
                             (true, true) => micro::<true, true>(&ops),
@@ -492,6 +498,9 @@ impl CTiles {
 
 /// A and B operands of one register block.
 struct Micro {
+    /// The bias of the block's first strip, the next strips' following it (null: none), from
+    /// which the C tiles start where they do not load.
+    bias: *const f32,
     a0: *const u16,
     a1: *const u16,
     b0: *const u16,
@@ -534,8 +543,9 @@ struct NextBlock {
 /// consecutive 1 KiB tiles; every enabled C pointer (and every `next` one) valid for 16 rows of 64
 /// bytes `c_stride` apart, every enabled store pointer for 16 rows of 64 bytes `store_stride`
 /// apart; every non-null prefetch run inside one allocation for `prefetch_lines` lines of 64
-/// bytes; `next` only with `ROWS2 && COLS2`, and `preloaded` only right after a block that had
-/// this one as its `next`.
+/// bytes; a non-null `bias` readable for 16 floats per enabled strip (and for the next block's
+/// two strips with `next`); `next` only with `ROWS2 && COLS2`, and `preloaded` only right after
+/// a block that had this one as its `next`.
 #[inline(always)]
 unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
     let row = TILE_ROW_BYTES;
@@ -568,11 +578,23 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
                     }
                 }
             }
-            (false, false) => {
+            (false, false) if k.bias.is_null() => {
                 tile_zero!("0");
                 tile_zero!("1");
                 tile_zero!("2");
                 tile_zero!("3");
+            }
+            (false, false) => {
+                tile_load!("0", k.bias, 0usize);
+                if COLS2 {
+                    tile_load!("1", k.bias.add(STRIP), 0usize);
+                }
+                if ROWS2 {
+                    tile_load!("2", k.bias, 0usize);
+                    if COLS2 {
+                        tile_load!("3", k.bias.add(STRIP), 0usize);
+                    }
+                }
             }
         }
         let plain_steps = k.k_tiles - usize::from(k.next.is_some());
@@ -598,13 +620,17 @@ unsafe fn micro<const ROWS2: bool, const COLS2: bool>(k: &Micro) {
             let (t, (nc, ns)) = (k.k_tiles - 1, (&next.c, next.c_stride));
             let off = t * TILE_ELEMS;
             prefetch_step(t);
+            // The next block's strips are the two after this block's.
+            let next_bias = |i: usize| k.bias.wrapping_add((2 + i % 2) * STRIP);
             macro_rules! hand_over {
                 ($tile:literal, $i:expr) => {
                     tile_store!($tile, st[$i], ss);
                     if k.load {
                         tile_load!($tile, nc[$i], ns);
-                    } else {
+                    } else if k.bias.is_null() {
                         tile_zero!($tile);
+                    } else {
+                        tile_load!($tile, next_bias($i), 0usize);
                     }
                 };
             }

@@ -201,6 +201,8 @@ unsafe fn compute_block(
 ) {
     let (n, k_pad, strip_len) = (w.n(), w.k_pad(), w.strip_len());
     let wbase = w.data().as_ptr();
+    // A product that does not accumulate starts from the weight's bias, or from zero without one.
+    let bias = if accumulate { None } else { w.bias() };
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         for kb in (0..k_pad).step_by(KC) {
@@ -229,10 +231,12 @@ unsafe fn compute_block(
                         ldo: n,
                         masks,
                         load,
+                        bias: bias
+                            .map_or(std::ptr::null(), |b| b.as_ptr().wrapping_add(sg * STRIP)),
                     };
                     // SAFETY: rows r0..r0+mr exist in the panel and in `out`; strips sg..sg+ns exist in
-                    // the packed weight (pairs kb/2 .. kb/2+pairs lie inside each strip); lanes of `out`
-                    // past column n are masked off.
+                    // the packed weight (pairs kb/2 .. kb/2+pairs lie inside each strip) and in its
+                    // bias (16 values each); lanes of `out` past column n are masked off.
                     unsafe { dispatch(mr, ns, &args) };
                 }
             }
@@ -251,6 +255,9 @@ struct MicroArgs {
     ldo: usize,
     masks: [__mmask16; NS],
     load: bool,
+    /// The bias of strip 0 of the block, the others following (null: none), from which the
+    /// accumulators start when they do not load `out`.
+    bias: *const f32,
 }
 
 /// Picks the register block shape for `mr` rows and `ns` strips.
@@ -287,7 +294,7 @@ unsafe fn dispatch(mr: usize, ns: usize, args: &MicroArgs) {
 /// # Safety
 /// `a` readable for R rows of `2·pairs` bf16 at stride `lda`; `b` readable for S strips of `pairs` rows
 /// of 32 bf16 at stride `strip_len`; `out` valid for R rows at stride `ldo` in the lanes `masks` enable;
-/// AVX-512F and AVX-512 BF16 available.
+/// a non-null `bias` readable for S·16 floats; AVX-512F and AVX-512 BF16 available.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn micro<const R: usize, const S: usize>(args: &MicroArgs) {
@@ -301,6 +308,12 @@ unsafe fn micro<const R: usize, const S: usize>(args: &MicroArgs) {
                         args.masks[s],
                         args.out.add(r * args.ldo + s * STRIP),
                     );
+                }
+            }
+        } else if !args.bias.is_null() {
+            for row in acc.iter_mut() {
+                for (s, v) in row.iter_mut().enumerate() {
+                    *v = _mm512_loadu_ps(args.bias.add(s * STRIP));
                 }
             }
         }

@@ -22,6 +22,14 @@ pub enum KernelError {
         /// Length of the slice given.
         actual: usize,
     },
+    /// A bias does not hold one value per output feature.
+    #[error("bias has {actual} elements, expected one per output feature: {n}")]
+    BiasLength {
+        /// Output features of the packed weight.
+        n: usize,
+        /// Length of the slice given.
+        actual: usize,
+    },
     /// The activation slice does not hold `m × k` elements.
     #[error("activation `a` has {actual} elements, expected m×k = {m}×{k} = {expected}")]
     ActivationLength {

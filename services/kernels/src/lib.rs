@@ -6,11 +6,12 @@
 //! §"Precision": "amp_bf16" = autocast bf16 over fp32 weights), the rest of this page:
 //!
 //! ```text
-//! out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ   (+ out when accumulating), f32 accumulation
+//! out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ (+ bias) (+ out when accumulating), f32 accumulation
 //! ```
 //!
-//! where `a` is an f32 activation (row-major) and `W` a PyTorch `nn.Linear.weight` `[n×k]`. It does not
-//! own bias, activation functions or any model logic; the runtime adds those.
+//! where `a` is an f32 activation (row-major), `W` a PyTorch `nn.Linear.weight` `[n×k]` and the
+//! optional bias its `nn.Linear.bias`, kept in f32. It does not own activation functions or any
+//! model logic; the runtime adds those.
 //!
 //! # Use
 //!
@@ -261,8 +262,10 @@ pub(crate) fn rows_overflow(m: usize, per_row: usize) -> KernelError {
     }
 }
 
-/// `out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ` (row-major, f32), added to `out` instead when `accumulate`,
-/// with f32 accumulation, on the kernel `w.kind()`.
+/// `out[m×n] = bf16(a)[m×k] · bf16(W)ᵀ (+ bias)` (row-major, f32), added to `out` instead when
+/// `accumulate`, with f32 accumulation, on the kernel `w.kind()`. A weight with a bias
+/// ([`PackedWeight::with_bias`]) starts each sum from it; accumulating, the bias is added to `out`
+/// first.
 ///
 /// `a` is row-major `[m × k]` f32 and is rounded to bf16 (round-to-nearest-even, as torch autocast
 /// casts) block by block inside the kernel; it is never copied whole. `m = 0` is a no-op.
@@ -282,6 +285,13 @@ pub fn matmul_bf16(
     kernel_available(w.kind())?;
     if m == 0 {
         return Ok(());
+    }
+    if let (true, Some(bias)) = (accumulate, w.bias()) {
+        for row in out.chunks_exact_mut(n) {
+            for (o, b) in row.iter_mut().zip(bias) {
+                *o += b;
+            }
+        }
     }
     // SAFETY: `kernel_available` passed just above for this kind (for AMX that includes the Linux
     // tile permission); lengths were checked against m, n, k.

@@ -433,11 +433,11 @@ mod x86 {
     }
 }
 
-/// A Linear weight packed once for the bf16 kernels.
+/// A Linear weight packed once for the bf16 kernels, with its bias if it has one.
 ///
 /// Memory is `n_pad × k_pad × 2` bytes (`n_pad`, `k_pad`: `n`, `k` rounded up to 16 and 32), i.e.
-/// 2 bytes per weight for the model's shapes. Immutable after packing and `Sync`: one `PackedWeight`
-/// serves any number of concurrent products.
+/// 2 bytes per weight for the model's shapes, plus `n_pad × 4` for a bias. Immutable after packing
+/// and `Sync`: one `PackedWeight` serves any number of concurrent products.
 pub struct PackedWeight {
     n: usize,
     k: usize,
@@ -445,6 +445,8 @@ pub struct PackedWeight {
     strips: usize,
     kind: KernelKind,
     data: AlignedBuf,
+    /// f32, zero past `n` to the last strip's end, 64-byte aligned (see [`PackedWeight::with_bias`]).
+    bias: Option<AlignedBuf>,
 }
 
 impl std::fmt::Debug for PackedWeight {
@@ -555,7 +557,33 @@ impl PackedWeight {
             strips,
             kind,
             data,
+            bias: None,
         })
+    }
+
+    /// The same weight with a bias: every product then computes `a · Wᵀ + bias`. The kernels
+    /// start each output tile from the bias instead of from zero (AMX loads a bias tile whose 16
+    /// rows are the same 64 bytes), so a Linear layer's bias costs no pass over its output of its
+    /// own: that pass was ~5% of a bf16 ViT pass. Errors with [`KernelError::BiasLength`] unless
+    /// `bias` holds `n` values.
+    pub fn with_bias(mut self, bias: &[f32]) -> Result<Self, KernelError> {
+        if bias.len() != self.n {
+            return Err(KernelError::BiasLength {
+                n: self.n,
+                actual: bias.len(),
+            });
+        }
+        let mut padded = AlignedBuf::zeroed(self.strips * STRIP * 4);
+        padded.as_f32_mut()[..self.n].copy_from_slice(bias);
+        self.bias = Some(padded);
+        Ok(self)
+    }
+
+    /// The bias, zero past `n` up to the last strip's end.
+    pub(crate) fn bias(&self) -> Option<&[f32]> {
+        self.bias
+            .as_ref()
+            .map(|b| &b.as_f32()[..self.strips * STRIP])
     }
 
     /// The same packed data, tagged to run on another kernel (the layout is shared, nothing is repacked).
@@ -581,9 +609,9 @@ impl PackedWeight {
         self.kind
     }
 
-    /// Heap bytes held by the packed data.
+    /// Heap bytes held by the packed data and bias.
     pub fn bytes(&self) -> usize {
-        self.data.bytes()
+        self.data.bytes() + self.bias.as_ref().map_or(0, AlignedBuf::bytes)
     }
 
     /// Unpacks to row-major `[n × k]` bf16, exactly the values the kernels multiply by.

@@ -116,14 +116,24 @@ unsafe fn compute_generic(
 ) {
     let (n, k_pad, strip_len) = (w.n(), w.k_pad(), w.strip_len());
     let data = w.data();
+    // A product that does not accumulate starts from the weight's bias, or from zero without one.
+    let bias = if accumulate { None } else { w.bias() };
     let mut wide = [[0.0f32; STRIP]; KC];
     for s in s0..s1 {
         let strip = &data[s * strip_len..][..strip_len];
         let col0 = s * STRIP;
         let valid = (n - col0).min(STRIP);
+        let start = match bias {
+            Some(bias) => Start::Bias(&bias[col0..col0 + STRIP]),
+            None => Start::Zero,
+        };
         for kb in (0..k_pad).step_by(KC) {
             let kc = KC.min(k_pad - kb);
-            let load = accumulate || kb > 0;
+            let start = if accumulate || kb > 0 {
+                Start::Out
+            } else {
+                start
+            };
             let src = &strip[kb * STRIP..][..kc * STRIP];
             for (pair_rows, src) in wide[..kc]
                 .chunks_exact_mut(2)
@@ -144,25 +154,48 @@ unsafe fn compute_generic(
                     std::slice::from_raw_parts_mut(out.add((r0 + r) * n + col0), valid)
                 };
                 match mr {
-                    1 => micro::<1>([a(0)], b, [o(0)], load),
-                    2 => micro::<2>([a(0), a(1)], b, [o(0), o(1)], load),
-                    3 => micro::<3>([a(0), a(1), a(2)], b, [o(0), o(1), o(2)], load),
-                    _ => micro::<4>([a(0), a(1), a(2), a(3)], b, [o(0), o(1), o(2), o(3)], load),
+                    1 => micro::<1>([a(0)], b, [o(0)], start),
+                    2 => micro::<2>([a(0), a(1)], b, [o(0), o(1)], start),
+                    3 => micro::<3>([a(0), a(1), a(2)], b, [o(0), o(1), o(2)], start),
+                    _ => micro::<4>([a(0), a(1), a(2), a(3)], b, [o(0), o(1), o(2), o(3)], start),
                 }
             }
         }
     }
 }
 
-/// `out[r] (+)= Σ_kk a[r][kk] · b[kk]` for `R` rows and one strip.
+/// What a block's sums start from.
+#[derive(Clone, Copy)]
+enum Start<'a> {
+    Zero,
+    /// What `out` holds (accumulating, or a later k block).
+    Out,
+    /// The strip's 16 bias values.
+    Bias(&'a [f32]),
+}
+
+/// `out[r] = start + Σ_kk a[r][kk] · b[kk]` for `R` rows and one strip.
 #[inline(always)]
-fn micro<const R: usize>(a: [&[f32]; R], b: &[[f32; STRIP]], out: [&mut [f32]; R], load: bool) {
+fn micro<const R: usize>(
+    a: [&[f32]; R],
+    b: &[[f32; STRIP]],
+    out: [&mut [f32]; R],
+    start: Start<'_>,
+) {
     // Equal lengths let the compiler drop the bounds checks in the hot loop.
     let a = a.map(|a| &a[..b.len()]);
     let mut acc = [[0.0f32; STRIP]; R];
-    if load {
-        for (acc, o) in acc.iter_mut().zip(&out) {
-            acc[..o.len()].copy_from_slice(o);
+    match start {
+        Start::Zero => {}
+        Start::Out => {
+            for (acc, o) in acc.iter_mut().zip(&out) {
+                acc[..o.len()].copy_from_slice(o);
+            }
+        }
+        Start::Bias(bias) => {
+            for acc in acc.iter_mut() {
+                acc.copy_from_slice(bias);
+            }
         }
     }
     for (kk, bk) in b.iter().enumerate() {

@@ -341,6 +341,45 @@ fn exact(a: &[f32], w: &[f32], m: usize, n: usize, k: usize) -> (Vec<f64>, Vec<f
 }
 
 #[test]
+fn a_weight_with_a_bias_starts_every_sum_from_it_on_every_kernel() {
+    let kinds = available_kernels();
+    let mut rng = Rng(33);
+    // Row tiles alone and in pairs, strips in whole 2 × 2 blocks that hand over to the next
+    // (n ≥ 64) and partial ones, depths within one k block and over several.
+    for (m, n, k) in [(1, 20, 33), (37, 130, 45), (70, 64, 300), (33, 100, 64)] {
+        let a = rng.vec(m * k);
+        let w = rng.vec(n * k);
+        let bias = rng.vec(n);
+        let rows_of_bias: Vec<f32> = (0..m).flat_map(|_| bias.iter().copied()).collect();
+        let (want, bound) = reference(&a, &w, m, n, k);
+        for &kind in &kinds {
+            let plain = PackedWeight::from_f32(&w, n, k, kind).unwrap();
+            let biased = PackedWeight::from_f32(&w, n, k, kind)
+                .unwrap()
+                .with_bias(&bias)
+                .unwrap();
+            assert!(biased.bytes() > plain.bytes());
+            let mut got = vec![f32::NAN; m * n];
+            matmul_bf16(&a, m, &biased, &mut got, false).unwrap();
+            let (with_bias, bias_bound) = plus_base(&want, &bound, &rows_of_bias);
+            assert_close(kind, (m, k, n), &got, &with_bias, &bias_bound);
+            // Accumulating adds the bias and the product to what `out` holds.
+            let base = rng.vec(m * n);
+            let mut summed = base.clone();
+            matmul_bf16(&a, m, &biased, &mut summed, true).unwrap();
+            let (all, all_bound) = plus_base(&with_bias, &bias_bound, &base);
+            assert_close(kind, (m, k, n), &summed, &all, &all_bound);
+        }
+    }
+    let packed = PackedWeight::from_f32(&[1.0; 6], 3, 2, best_kernel()).unwrap();
+    assert_eq!(
+        packed.with_bias(&[0.5; 2]).unwrap_err(),
+        KernelError::BiasLength { n: 3, actual: 2 }
+    );
+    println!("kernels run: {}", ran(&kinds));
+}
+
+#[test]
 fn split_products_keep_sixteen_bits_and_bf16_rounded_ones_equal_the_plain_product_on_every_kernel()
 {
     let kinds = available_kernels();

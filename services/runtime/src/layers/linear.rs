@@ -12,7 +12,8 @@
 //!   load into a [`PackedWeight`] (2 bytes per weight; bf16 checkpoints are packed straight from
 //!   the mapping, f32 ones rounded to nearest even) and the product is
 //!   `bf16(x) · bf16(W)ᵀ` with f32 accumulation ([`vla_kernels::matmul_bf16`]); the bias stays
-//!   f32 and is added in f32. The f32 weight is not kept.
+//!   f32 and is packed with the weight, whose kernel starts every sum from it. The f32 weight is
+//!   not kept.
 //!
 //! Both paths compute each output row independently of the other rows (see
 //! [`matmul_transposed`]; the bf16 kernels block and thread over rows and columns but never
@@ -108,6 +109,18 @@ enum Weight {
 }
 
 impl Weight {
+    /// A bf16 weight carrying the layer's bias, which its kernel adds.
+    fn bf16(
+        packed: PackedWeight,
+        bias: Option<&[f32]>,
+    ) -> std::result::Result<Self, vla_kernels::KernelError> {
+        let packed = match bias {
+            Some(bias) => packed.with_bias(bias)?,
+            None => packed,
+        };
+        Ok(Weight::Bf16(Arc::new(packed)))
+    }
+
     /// An f32 weight `[n × k]`, packed for the f32 kernel where it can run.
     fn f32(w: Vec<f32>, n: usize, k: usize) -> std::result::Result<Self, vla_kernels::KernelError> {
         if f32_kernel_available() && n > 0 && k > 0 {
@@ -149,6 +162,11 @@ impl Linear {
         out_features: usize,
         bias: bool,
     ) -> Result<Self> {
+        let bias = if bias {
+            Some(vb.get("bias", &[out_features])?)
+        } else {
+            None
+        };
         let weight = match vb.precision() {
             Precision::F32 => {
                 let w = vb.get("weight", shape)?;
@@ -173,15 +191,11 @@ impl Linear {
                 } else {
                     let w = vb.get("weight", shape)?;
                     PackedWeight::from_f32(&w, out_features, in_features, kind)
-                }
-                .map_err(kernel_err)?;
-                Weight::Bf16(Arc::new(packed))
+                };
+                packed
+                    .and_then(|packed| Weight::bf16(packed, bias.as_deref()))
+                    .map_err(kernel_err)?
             }
-        };
-        let bias = if bias {
-            Some(vb.get("bias", &[out_features])?)
-        } else {
-            None
         };
         Ok(Linear {
             weight,
@@ -216,22 +230,16 @@ impl Linear {
             key: format!("Linear({}→{})", self.in_features, self.out_features),
             source,
         };
+        let (n, k) = (self.out_features, self.in_features);
         let packed = match &self.weight {
-            Weight::F32(w) => PackedWeight::from_f32(w, self.out_features, self.in_features, kind)
-                .map_err(kernel_err)?,
-            Weight::F32Packed(p) => {
-                PackedWeight::from_f32(&p.to_f32(), self.out_features, self.in_features, kind)
-                    .map_err(kernel_err)?
-            }
-            Weight::Bf16(p) => {
-                PackedWeight::from_bf16(&p.to_bf16(), self.out_features, self.in_features, kind)
-                    .map_err(kernel_err)?
-            }
+            Weight::F32(w) => PackedWeight::from_f32(w, n, k, kind),
+            Weight::F32Packed(p) => PackedWeight::from_f32(&p.to_f32(), n, k, kind),
+            Weight::Bf16(p) => PackedWeight::from_bf16(&p.to_bf16(), n, k, kind),
         };
-        Ok(Linear {
-            weight: Weight::Bf16(Arc::new(packed)),
-            ..self
-        })
+        let weight = packed
+            .and_then(|packed| Weight::bf16(packed, self.bias.as_deref()))
+            .map_err(kernel_err)?;
+        Ok(Linear { weight, ..self })
     }
 
     /// The layer cut down to the output features `outputs` (concatenated in order) and the input
@@ -273,6 +281,12 @@ impl Linear {
             key: format!("Linear({k}→{n}) selection"),
             source,
         };
+        let bias: Option<Vec<f32>> = self.bias.as_ref().filter(|_| inputs.start == 0).map(|b| {
+            outputs
+                .iter()
+                .flat_map(|r| b[r.clone()].iter().copied())
+                .collect()
+        });
         let weight = match &self.weight {
             Weight::F32(w) => Weight::f32(pick(w, k, outputs, &inputs), n_sel, k_sel),
             Weight::F32Packed(p) => {
@@ -284,15 +298,9 @@ impl Linear {
                 k_sel,
                 p.kind(),
             )
-            .map(|p| Weight::Bf16(Arc::new(p))),
+            .and_then(|p| Weight::bf16(p, bias.as_deref())),
         }
         .map_err(kernel_err)?;
-        let bias = self.bias.as_ref().filter(|_| inputs.start == 0).map(|b| {
-            outputs
-                .iter()
-                .flat_map(|r| b[r.clone()].iter().copied())
-                .collect()
-        });
         Ok(Linear {
             weight,
             bias,
@@ -327,7 +335,15 @@ impl Linear {
         }
     }
 
-    /// Bytes held by the weight and bias.
+    /// The bias still to be added after the product: a bf16 kernel starts from it itself.
+    fn bias_after_product(&self) -> Option<&[f32]> {
+        match self.weight {
+            Weight::Bf16(_) => None,
+            Weight::F32(_) | Weight::F32Packed(_) => self.bias.as_deref(),
+        }
+    }
+
+    /// Bytes held by the weight and bias (a bf16 weight holds its own copy of the bias).
     pub fn bytes(&self) -> usize {
         let weight = match &self.weight {
             Weight::F32(w) => w.len() * 4,
@@ -354,8 +370,9 @@ impl Linear {
     /// `residual += x · Wᵀ + b`, the product and its bias first (as the reference adds a
     /// layer's output to its residual stream: accumulating the product onto the residual inside
     /// the kernel rounded at the residual's magnitude and moved the f32 LLM's layer outputs from
-    /// 0.11 to 0.19 of the golden tolerance). `product` (`[rows, out]`) receives `x · Wᵀ`; the
-    /// bias and the residual are then added in one pass over the rows, split over the pool.
+    /// 0.11 to 0.19 of the golden tolerance). `product` (`[rows, out]`) receives `x · Wᵀ` (plus
+    /// the bias, on a bf16 kernel); the bias, if still to add, and the residual are then added in
+    /// one pass over the rows, split over the pool.
     pub fn forward_add_into(
         &self,
         x: &[f32],
@@ -366,7 +383,8 @@ impl Linear {
         self.product(x, rows, product);
         // Compiled for AVX-512 where the CPU has it: baseline-compiled (four lanes, SSE), this
         // pass and the bias pass in `finish_rows` took 9.7% of a bf16 ViT pass, 6–7% now.
-        let add = |(res, prod): (&mut [f32], &[f32])| match &self.bias {
+        let bias = self.bias_after_product();
+        let add = |(res, prod): (&mut [f32], &[f32])| match bias {
             Some(bias) => fastmath::add_biased_row(res, prod, bias),
             None => fastmath::add_row(res, prod),
         };
@@ -418,13 +436,15 @@ impl Linear {
         }
     }
 
-    /// Adds the bias to every row of `out`, then applies `activation` to it.
+    /// Adds the bias to every row of `out` where the product did not, then applies `activation`
+    /// to it.
     fn finish_rows(&self, out: &mut [f32], activation: Option<fn(&mut [f32])>) {
-        if self.bias.is_none() && activation.is_none() {
+        let bias = self.bias_after_product();
+        if bias.is_none() && activation.is_none() {
             return;
         }
         let finish = |row: &mut [f32]| {
-            if let Some(bias) = &self.bias {
+            if let Some(bias) = bias {
                 fastmath::add_row(row, bias);
             }
             if let Some(activation) = activation {
