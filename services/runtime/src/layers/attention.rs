@@ -88,11 +88,12 @@ impl Products {
     }
 
     /// Plain bf16 products on `kernel` for a stage whose Linear layers run there (`None`, f32
-    /// precision: f32 products); Foundry-VLA's stages use them. Against split products, the
-    /// golden sets' bf16 actions moved from 0.69/0.67/0.90 to 0.64/0.72/0.90 of the reference's
-    /// own autocast drift (real geometry, tiny causal, tiny bidirectional; the bound is 2), and
-    /// every kernel computes the same rounded products, where split ones need AMX. The VAT keeps
-    /// split products: plain ones in its attention moved it from 0.53 to 1.11 of its drift.
+    /// precision: f32 products); Foundry-VLA's stages use them. Switching from split products
+    /// moved the golden sets' bf16 actions from 0.69/0.67/0.90 to 0.64/0.72/0.90 of the
+    /// reference's own autocast drift (real geometry, tiny causal, tiny bidirectional; the bound
+    /// is 2), within how far any change of summation order moves them (the biases added first
+    /// took them to 0.81/0.86/0.90); and every kernel computes the same rounded products, where
+    /// split ones need AMX. The VAT keeps split products: plain ones moved it from 0.53 to 1.11.
     pub fn bf16_on(kernel: Option<KernelKind>) -> Self {
         kernel.map_or(Products::F32, Products::Bf16)
     }
