@@ -25,7 +25,8 @@
 //!   which reuses nothing), so the two A tiles of a row pair over one
 //!   block (16 KiB) stay in L1 while the B strips of the column block stream from L2; columns in blocks
 //!   of [`NC_STRIPS`] strips (B block 256 KiB, accumulators up to 1 MiB for [`Amx::MC`] rows, both
-//!   L2-resident). The first `k` block starts from zeroed tiles unless accumulating. With enough row
+//!   L2-resident). The first `k` block starts from zeroed tiles, or from the bias (one 64-byte row
+//!   loaded into all 16 rows of a tile with a zero stride), unless accumulating. With enough row
 //!   pairs to reuse each block, the micro-kernels prefetch the next block's weights into L2 while
 //!   they work on this one ([`PREFETCH_MIN_ROW_PAIRS`]). Tile operand loads
 //!   do not overlap well with `TDPBF16PS` on the tiles they refill (tiles are not renamed), so the
