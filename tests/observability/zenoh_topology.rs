@@ -83,16 +83,20 @@ async fn zenoh_configs_route_a_worker_behind_a_host_router_to_the_router_and_a_r
     let router = open_from("member.json5", Some("peer"), None, Some(hub_port)).await;
     let robot = open_from("robot-client.json5", None, None, Some(hub_port)).await;
 
+    // Each side declares its queryable before its liveliness token, as the worker and router
+    // processes do: declarations travel each link in order, so whoever sees a token can reach
+    // the queryable declared before it (the other order failed on a loaded machine: the
+    // router saw the token while the queryable was still on its way and got no answer).
     let base = format!("vla-obs-test/{}", std::process::id());
+    let work = worker
+        .declare_queryable(format!("{base}/stage/llm"))
+        .await
+        .expect("worker queryable");
     let token = worker
         .liveliness()
         .declare_token(format!("{base}/worker/llm-a"))
         .await
         .expect("token");
-    let work = worker
-        .declare_queryable(format!("{base}/stage/llm"))
-        .await
-        .expect("worker queryable");
     let serve_work = tokio::spawn(async move {
         while let Ok(query) = work.recv_async().await {
             let key = query.key_expr().clone();
@@ -103,6 +107,11 @@ async fn zenoh_configs_route_a_worker_behind_a_host_router_to_the_router_and_a_r
         .declare_queryable(format!("{base}/infer"))
         .await
         .expect("router queryable");
+    let router_token = router
+        .liveliness()
+        .declare_token(format!("{base}/router/r1"))
+        .await
+        .expect("router token");
     let serve_entry = tokio::spawn(async move {
         if let Ok(query) = entry.recv_async().await {
             let key = query.key_expr().clone();
@@ -111,7 +120,7 @@ async fn zenoh_configs_route_a_worker_behind_a_host_router_to_the_router_and_a_r
     });
 
     // The router sees the worker's token through two routers and reaches its queryable; the
-    // robot reaches the router's.
+    // robot sees the router's token and reaches its queryable.
     assert!(
         sees_token(&router, &format!("{base}/worker/**")).await,
         "the router never saw the worker's liveliness token"
@@ -120,10 +129,14 @@ async fn zenoh_configs_route_a_worker_behind_a_host_router_to_the_router_and_a_r
         ask(&router, &format!("{base}/stage/llm")).await,
         "batch done"
     );
+    assert!(
+        sees_token(&robot, &format!("{base}/router/**")).await,
+        "the robot never saw the router's liveliness token"
+    );
     assert_eq!(ask(&robot, &format!("{base}/infer")).await, "actions");
     serve_entry.await.expect("router queryable task");
 
-    drop(token);
+    drop((token, router_token));
     for session in [worker, router, robot, host, hub] {
         session.close().await.expect("close");
     }
