@@ -69,31 +69,17 @@ fn main() {
 }
 
 #[cfg(target_arch = "x86_64")]
+#[path = "support/lines.rs"]
+mod lines;
+
+#[cfg(target_arch = "x86_64")]
 mod probe {
+    use super::lines::Lines;
     use std::arch::asm;
 
     /// Palette 1, tiles 0..8 all 16 rows × 64 bytes (the kernel's configuration).
     #[repr(C, align(64))]
     struct TileConfig([u8; 64]);
-
-    /// A buffer of `bytes` (at least one tile pair) starting on a cache line, every page written.
-    struct Lines(Vec<u8>, usize);
-
-    impl Lines {
-        fn new(bytes: usize) -> Self {
-            let v: Vec<u8> = (0..bytes.max(4096) + 64)
-                .map(|i| (i * 37 % 251) as u8)
-                .collect();
-            let skew = v.as_ptr().align_offset(64);
-            Lines(v, skew)
-        }
-        fn at(&self, offset: usize) -> *const u8 {
-            self.0[self.1 + offset..].as_ptr()
-        }
-        fn at_mut(&mut self, offset: usize) -> *mut u8 {
-            self.0[self.1 + offset..].as_mut_ptr()
-        }
-    }
 
     /// `steps` k steps of the 2 × 2 block; A and B cycle through `a_bytes` / `b_bytes` (2 KiB
     /// per step each; 0: the same tiles, never reloaded), C switched every `c_every` steps.

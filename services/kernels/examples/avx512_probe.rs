@@ -81,7 +81,12 @@ fn main() {
 }
 
 #[cfg(target_arch = "x86_64")]
+#[path = "support/lines.rs"]
+mod lines;
+
+#[cfg(target_arch = "x86_64")]
 mod probe {
+    use super::lines::Lines;
     use std::arch::asm;
 
     /// Loop iterations of the register-only cases (24 instructions each).
@@ -112,33 +117,6 @@ mod probe {
                 Case::FmaPeak => (PEAK_ITERATIONS * 24 * 32) as f64,
                 Case::Block { .. } => (BLOCK_CALLS * PAIRS as u64 * 24 * 64) as f64,
             }
-        }
-    }
-
-    /// A buffer of `bytes` starting on a cache line, every page written (pages never written
-    /// all map to one zero page, which would turn an L2 stream into L1 hits).
-    struct Lines(Vec<u8>, usize);
-
-    impl Lines {
-        fn new(bytes: usize) -> Self {
-            // bf16 values in [0.5, 1) in every 16-bit lane: finite operands, no subnormals.
-            let v: Vec<u8> = (0..bytes + 64)
-                .map(|i| {
-                    if i % 2 == 0 {
-                        (i * 37 % 251) as u8
-                    } else {
-                        0x3f
-                    }
-                })
-                .collect();
-            let skew = v.as_ptr().align_offset(64);
-            Lines(v, skew)
-        }
-        fn at(&self, offset: usize) -> *const u8 {
-            self.0[self.1 + offset..].as_ptr()
-        }
-        fn at_mut(&mut self, offset: usize) -> *mut u8 {
-            self.0[self.1 + offset..].as_mut_ptr()
         }
     }
 
