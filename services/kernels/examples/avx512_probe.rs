@@ -7,7 +7,8 @@
 //! an array of 24 `__m512` accumulators written with intrinsics, and the loop then measures the
 //! stack):
 //! - `VDPBF16PS` into 24 independent accumulators with register operands: the core's bf16 ceiling.
-//!   `VFMADD231PS` the same way: its f32 ceiling (the packed f32 kernel's).
+//!   `VFMADD231PS` the same way: its f32 ceiling (the packed f32 kernel's). Both are the library's
+//!   own measurement, [`vla_kernels::measure_ceiling`], which `vla-mesh bench` runs too.
 //! - The bf16 kernel's 6 × 4 register block as the kernel runs it: per pair of k, four 64-byte
 //!   loads of W (one per 16-column strip) and six 32-bit broadcasts of A feed 24 `VDPBF16PS`. The 24
 //!   accumulators are loaded before and stored after every 128 pairs, one of the kernel's k blocks.
@@ -22,57 +23,84 @@
 #[cfg(target_arch = "x86_64")]
 fn main() {
     use std::time::Instant;
+    use vla_kernels::{measure_ceiling, KernelKind, Unit};
 
     if !(is_x86_feature_detected!("avx512f") && is_x86_feature_detected!("avx512bf16")) {
         println!("avx512_probe: this CPU lacks AVX-512F or AVX-512 BF16");
         return;
     }
+    let dot = Unit::Bf16(KernelKind::Avx512Bf16);
     let cases = [
-        ("VDPBF16PS, registers only", probe::Case::DotPeak, 1),
-        ("VFMADD231PS (f32), registers only", probe::Case::FmaPeak, 1),
+        ("VDPBF16PS, registers only", Case::Ceiling(dot), 1),
+        (
+            "VFMADD231PS (f32), registers only",
+            Case::Ceiling(Unit::F32Fma),
+            1,
+        ),
         (
             "6 x 4 block, A and W from L1",
-            probe::Case::Block { w_bytes: 32 << 10 },
+            Case::Block { w_bytes: 32 << 10 },
             1,
         ),
         (
             "6 x 4 block, W streaming from L2 (512 KiB)",
-            probe::Case::Block { w_bytes: 512 << 10 },
+            Case::Block { w_bytes: 512 << 10 },
             1,
         ),
         (
             "VDPBF16PS, registers only, both cores",
-            probe::Case::DotPeak,
+            Case::Ceiling(dot),
             2,
         ),
         (
             "6 x 4 block, A and W from L1, both cores",
-            probe::Case::Block { w_bytes: 32 << 10 },
+            Case::Block { w_bytes: 32 << 10 },
             2,
         ),
     ];
     let mut first = None;
     for (name, case, threads) in cases {
-        // Best of three runs; with two threads, a run lasts until both are done.
-        let secs = (0..3)
-            .map(|_| {
-                let start = Instant::now();
-                std::thread::scope(|scope| {
-                    for _ in 0..threads {
-                        // SAFETY: AVX-512F and AVX-512 BF16 were detected above.
-                        scope.spawn(move || unsafe { probe::run(case) });
-                    }
-                });
-                start.elapsed().as_secs_f64()
-            })
-            .fold(f64::INFINITY, f64::min);
-        let gflops = case.flops() / secs / 1e9;
+        let gflops = match case {
+            // The library's measurement: best of three runs, all threads at once.
+            Case::Ceiling(unit) => match measure_ceiling(unit, threads) {
+                Ok(c) => c.gflops_per_thread(),
+                Err(e) => {
+                    println!("{name:>46}: {e}");
+                    continue;
+                }
+            },
+            Case::Block { w_bytes } => {
+                // Best of three runs; with two threads, a run lasts until both are done.
+                let secs = (0..3)
+                    .map(|_| {
+                        let start = Instant::now();
+                        std::thread::scope(|scope| {
+                            for _ in 0..threads {
+                                // SAFETY: AVX-512F and AVX-512 BF16 were detected above.
+                                scope.spawn(move || unsafe { probe::block(w_bytes) });
+                            }
+                        });
+                        start.elapsed().as_secs_f64()
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                probe::BLOCK_FLOPS / secs / 1e9
+            }
+        };
         let base = *first.get_or_insert(gflops);
         println!(
             "{name:>46}: {gflops:6.1} GFLOP/s per core  ({:.2} of the first line)",
             gflops / base
         );
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+enum Case {
+    /// An instruction alone on register operands ([`vla_kernels::measure_ceiling`]).
+    Ceiling(vla_kernels::Unit),
+    /// The register block with W cycling through `w_bytes` (whole 32 KiB slices).
+    Block { w_bytes: usize },
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -89,8 +117,6 @@ mod probe {
     use super::lines::Lines;
     use std::arch::asm;
 
-    /// Loop iterations of the register-only cases (24 instructions each).
-    const PEAK_ITERATIONS: u64 = 1 << 24;
     /// Calls of the register block, each 128 pairs of k.
     const BLOCK_CALLS: u64 = 1 << 16;
     /// Pairs of k per call: the kernel's k block of 256.
@@ -98,89 +124,17 @@ mod probe {
     /// Bytes of one pair of k across one strip: 16 columns × 2 bf16.
     const PAIR_BYTES: usize = 64;
 
-    #[derive(Clone, Copy)]
-    pub enum Case {
-        DotPeak,
-        FmaPeak,
-        /// The register block with W cycling through `w_bytes` (whole 32 KiB slices).
-        Block {
-            w_bytes: usize,
-        },
-    }
-
-    impl Case {
-        /// Floating-point operations of one thread's run.
-        pub fn flops(self) -> f64 {
-            match self {
-                // 24 instructions × 16 lanes × 2 pairs × 2 operations (bf16); × 1 pair (f32).
-                Case::DotPeak => (PEAK_ITERATIONS * 24 * 64) as f64,
-                Case::FmaPeak => (PEAK_ITERATIONS * 24 * 32) as f64,
-                Case::Block { .. } => (BLOCK_CALLS * PAIRS as u64 * 24 * 64) as f64,
-            }
-        }
-    }
-
-    /// 24 independent `INSN zmm_i, zmm30, zmm31` per iteration, accumulators zeroed first.
-    macro_rules! peak {
-        ($insn:literal) => {
-            asm!(
-                "vpbroadcastd zmm30, {one:e}",
-                "vpbroadcastd zmm31, {one:e}",
-                "vpxord zmm0, zmm0, zmm0", "vpxord zmm1, zmm1, zmm1", "vpxord zmm2, zmm2, zmm2",
-                "vpxord zmm3, zmm3, zmm3", "vpxord zmm4, zmm4, zmm4", "vpxord zmm5, zmm5, zmm5",
-                "vpxord zmm6, zmm6, zmm6", "vpxord zmm7, zmm7, zmm7", "vpxord zmm8, zmm8, zmm8",
-                "vpxord zmm9, zmm9, zmm9", "vpxord zmm10, zmm10, zmm10", "vpxord zmm11, zmm11, zmm11",
-                "vpxord zmm12, zmm12, zmm12", "vpxord zmm13, zmm13, zmm13", "vpxord zmm14, zmm14, zmm14",
-                "vpxord zmm15, zmm15, zmm15", "vpxord zmm16, zmm16, zmm16", "vpxord zmm17, zmm17, zmm17",
-                "vpxord zmm18, zmm18, zmm18", "vpxord zmm19, zmm19, zmm19", "vpxord zmm20, zmm20, zmm20",
-                "vpxord zmm21, zmm21, zmm21", "vpxord zmm22, zmm22, zmm22", "vpxord zmm23, zmm23, zmm23",
-                "2:",
-                concat!($insn, " zmm0, zmm30, zmm31"), concat!($insn, " zmm1, zmm30, zmm31"),
-                concat!($insn, " zmm2, zmm30, zmm31"), concat!($insn, " zmm3, zmm30, zmm31"),
-                concat!($insn, " zmm4, zmm30, zmm31"), concat!($insn, " zmm5, zmm30, zmm31"),
-                concat!($insn, " zmm6, zmm30, zmm31"), concat!($insn, " zmm7, zmm30, zmm31"),
-                concat!($insn, " zmm8, zmm30, zmm31"), concat!($insn, " zmm9, zmm30, zmm31"),
-                concat!($insn, " zmm10, zmm30, zmm31"), concat!($insn, " zmm11, zmm30, zmm31"),
-                concat!($insn, " zmm12, zmm30, zmm31"), concat!($insn, " zmm13, zmm30, zmm31"),
-                concat!($insn, " zmm14, zmm30, zmm31"), concat!($insn, " zmm15, zmm30, zmm31"),
-                concat!($insn, " zmm16, zmm30, zmm31"), concat!($insn, " zmm17, zmm30, zmm31"),
-                concat!($insn, " zmm18, zmm30, zmm31"), concat!($insn, " zmm19, zmm30, zmm31"),
-                concat!($insn, " zmm20, zmm30, zmm31"), concat!($insn, " zmm21, zmm30, zmm31"),
-                concat!($insn, " zmm22, zmm30, zmm31"), concat!($insn, " zmm23, zmm30, zmm31"),
-                "dec rcx",
-                "jnz 2b",
-                // bf16 1.0 in both halves of every lane (as f32: 1.0039).
-                one = in(reg) 0x3f80_3f80u32,
-                inout("rcx") PEAK_ITERATIONS => _,
-                clobber_abi("C"),
-                options(nostack, nomem),
-            )
-        };
-    }
-
-    /// Runs one thread's share of `case`.
-    ///
-    /// # Safety
-    /// The CPU must have AVX-512F and AVX-512 BF16.
-    #[target_feature(enable = "avx512f,avx512bf16")]
-    pub unsafe fn run(case: Case) {
-        // SAFETY: forwarded.
-        unsafe {
-            match case {
-                Case::DotPeak => peak!("vdpbf16ps"),
-                Case::FmaPeak => peak!("vfmadd231ps"),
-                Case::Block { w_bytes } => block(w_bytes),
-            }
-        }
-    }
+    /// Floating-point operations of one thread's [`block`]: 24 `VDPBF16PS` per pair, each 16
+    /// lanes × 2 pairs × 2 operations.
+    pub const BLOCK_FLOPS: f64 = (BLOCK_CALLS * PAIRS as u64 * 24 * 64) as f64;
 
     /// [`BLOCK_CALLS`] calls of the 6 × 4 block over [`PAIRS`] pairs each, W's slice advancing
     /// through `w_bytes` from call to call.
     ///
     /// # Safety
-    /// As [`run`].
+    /// The CPU must have AVX-512F and AVX-512 BF16.
     #[target_feature(enable = "avx512f,avx512bf16")]
-    unsafe fn block(w_bytes: usize) {
+    pub unsafe fn block(w_bytes: usize) {
         let slice = 4 * PAIRS * PAIR_BYTES;
         let slices = (w_bytes / slice).max(1);
         let w = Lines::new(slices * slice);

@@ -168,7 +168,7 @@ unsafe fn zero_pad_rows(panel: *mut u16, rows: usize, k_tiles: usize) {
 
 /// The 64-byte tile configuration loaded by `LDTILECFG` (Intel SDM vol. 2, "LDTILECFG").
 #[repr(C, align(64))]
-struct TileConfig {
+pub(crate) struct TileConfig {
     palette: u8,
     start_row: u8,
     reserved: [u8; 14],
@@ -178,7 +178,7 @@ struct TileConfig {
 
 impl TileConfig {
     /// Palette 1 with tiles 0..8 all 16 rows × 64 bytes.
-    fn full_tiles() -> Self {
+    pub(crate) fn full_tiles() -> Self {
         let mut cfg = TileConfig {
             palette: 1,
             start_row: 0,

@@ -1,8 +1,8 @@
 //! The crate's one error type.
 //!
-//! Owns [`KernelError`]: every way packing weights or running a product can be refused. Messages name the
-//! operand (`a`, `w`, `out`), the limit and the value given, so the runtime can pass them on unchanged
-//! with the Linear's tensor key prepended. Nothing here panics; the checks run before any allocation.
+//! Owns [`KernelError`]: every way packing weights, running a product or measuring a ceiling can be
+//! refused. Messages name the operand (`a`, `w`, `out`), the limit and the value given, so the runtime
+//! can pass them on unchanged with the Linear's tensor key prepended. Nothing here panics; the checks run before any allocation.
 
 use crate::KernelKind;
 
@@ -72,6 +72,14 @@ pub enum KernelError {
         /// The kernel asked for.
         kind: KernelKind,
         /// What detection found missing (CPU flag, OS permission, architecture).
+        reason: String,
+    },
+    /// A unit has no instruction whose rate could be measured ([`crate::measure_ceiling`]).
+    #[error("no arithmetic ceiling to measure for {unit}: {reason}")]
+    NoCeiling {
+        /// The unit asked for.
+        unit: String,
+        /// Why it has none.
         reason: String,
     },
     /// The f32 kernel was called on a machine without AVX-512F.

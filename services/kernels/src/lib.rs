@@ -41,6 +41,12 @@
 //! accumulation-order noise: a machine without AMX gets the next-best kernel with the same results.
 //! [`detection_report`] says which kernels can run and why the others cannot.
 //!
+//! # Ceilings
+//!
+//! [`measure_ceiling`] times a kernel's dot-product instruction (or the f32 FMA) alone on register
+//! operands, on as many threads as asked: the rate no product can beat on this machine, measured
+//! now, so that a stage's rate can be read as a fraction of the CPU (`vla-mesh bench` prints it).
+//!
 //! # Numerics
 //!
 //! - Weights are rounded to bf16 once, at packing (round-to-nearest-even, bit-identical to
@@ -100,6 +106,7 @@ mod amx;
 #[cfg(target_arch = "x86_64")]
 mod avx512;
 mod buffer;
+mod ceiling;
 mod detect;
 mod driver;
 mod error;
@@ -108,6 +115,7 @@ mod portable;
 mod sgemm;
 mod split;
 
+pub use ceiling::{measure_ceiling, Ceiling, Unit};
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};

@@ -31,7 +31,8 @@ pub mod weights;
 
 pub use error::RuntimeError;
 pub use precision::{
-    available_kernels, bf16_kernel, f32_kernel, kernel_report, KernelKind, Precision,
+    arithmetic_ceiling, available_kernels, bf16_kernel, f32_kernel, kernel_report, Ceiling,
+    KernelKind, Precision,
 };
 
 /// Result alias used throughout the runtime.

@@ -27,7 +27,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::OnceLock;
 
-pub use vla_kernels::KernelKind;
+pub use vla_kernels::{Ceiling, KernelKind};
 
 /// What the f32 path's Linear products run on here: `"avx512f"` (the packed kernel of
 /// [`vla_kernels::matmul_f32`]) or `"faer"` on CPUs without AVX-512F.
@@ -121,6 +121,21 @@ fn parse_kernel(name: &str) -> std::result::Result<KernelKind, String> {
             one_line(&vla_kernels::detection_report())
         ))
     }
+}
+
+/// The arithmetic ceiling of `precision`'s products on this CPU, measured now on `threads` threads
+/// at once ([`vla_kernels::measure_ceiling`]): the AVX-512 FMA for f32, and for bf16 the best
+/// bf16 unit here, whichever kernel a model was told to use, since that is what the CPU allows.
+/// The error says why there is none: no AVX-512F, or no bf16 unit beyond the portable kernel.
+pub fn arithmetic_ceiling(
+    precision: Precision,
+    threads: usize,
+) -> std::result::Result<Ceiling, vla_kernels::KernelError> {
+    let unit = match precision {
+        Precision::F32 => vla_kernels::Unit::F32Fma,
+        Precision::Bf16 => vla_kernels::Unit::Bf16(vla_kernels::best_kernel()),
+    };
+    vla_kernels::measure_ceiling(unit, threads)
 }
 
 /// Every kernel this machine can run, best first (always ends with the portable one).

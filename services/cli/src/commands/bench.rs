@@ -20,6 +20,11 @@
 //!   each of `--repeats` rounds), and the median and range of those rounds' speed-ups are
 //!   printed too: a shared machine's load changes within minutes.
 //!
+//! - **the CPU's ceiling**: every row's GFLOP/s as a share of the arithmetic ceiling of its
+//!   precision on this CPU ([`Ceilings`]), measured before every timed round of this run, so the
+//!   share does not move with the host's clock as GFLOP/s does. For Foundry-VLA it also gives the
+//!   shortest replan the CPU allows, and so the most any implementation could gain on torch here.
+//!
 //! FLOPs are counted analytically from the config (2·m·k·n per product, 4·q·k·d per attention
 //! layer as executed, the causal mask included in full because the kernels compute the masked
 //! scores too), so every mode of one shape is credited the same work.
@@ -36,7 +41,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use faer::{Accum, Mat, Par};
 use vla_runtime::layers::Linear;
-use vla_runtime::{KernelKind, Precision};
+use vla_runtime::{arithmetic_ceiling, Ceiling, KernelKind, Precision};
 
 /// Arguments of `vla-mesh bench`.
 #[derive(clap::Args)]
@@ -131,6 +136,84 @@ impl Work {
 
     pub(crate) fn flops(&self) -> f64 {
         self.gemm_flops() + self.other_flops
+    }
+}
+
+/// The arithmetic ceiling of each precision on this CPU ([`arithmetic_ceiling`], on the bench's
+/// threads), measured again before every timed round; each keeps the highest of its
+/// measurements, the one taken at the fastest clock. Rows are the fastest of their rounds, so a
+/// row's share of its ceiling compares best with best. The loop is about 80 ms of one instruction
+/// on register operands, short against a round.
+#[derive(Default)]
+pub(crate) struct Ceilings {
+    f32: Option<Ceiling>,
+    bf16: Option<Ceiling>,
+    /// Measurements taken, per precision (f32, bf16).
+    counts: [usize; 2],
+    /// Why a precision has no ceiling here, when it has none.
+    missing: Vec<(Precision, String)>,
+}
+
+impl Ceilings {
+    fn slot(&mut self, precision: Precision) -> (&mut Option<Ceiling>, &mut usize) {
+        match precision {
+            Precision::F32 => (&mut self.f32, &mut self.counts[0]),
+            Precision::Bf16 => (&mut self.bf16, &mut self.counts[1]),
+        }
+    }
+
+    /// Measures `precision`'s ceiling now and keeps it if it is the highest so far.
+    pub(crate) fn measure(&mut self, precision: Precision) {
+        match arithmetic_ceiling(precision, threads()) {
+            Ok(now) => {
+                let (best, count) = self.slot(precision);
+                *count += 1;
+                if best.is_none_or(|b| now.gflops > b.gflops) {
+                    *best = Some(now);
+                }
+            }
+            Err(e) => {
+                if !self.missing.iter().any(|(p, _)| *p == precision) {
+                    self.missing.push((precision, e.to_string()));
+                }
+            }
+        }
+    }
+
+    /// The highest ceiling of `precision` measured so far.
+    pub(crate) fn of(&self, precision: Precision) -> Option<Ceiling> {
+        match precision {
+            Precision::F32 => self.f32,
+            Precision::Bf16 => self.bf16,
+        }
+    }
+
+    /// `gflops` as a percentage of `precision`'s ceiling, or `-` without one.
+    pub(crate) fn share(&self, precision: Precision, gflops: f64) -> String {
+        self.of(precision).map_or("-".to_owned(), |c| {
+            format!("{:.0}%", 100.0 * gflops / c.gflops)
+        })
+    }
+
+    /// One line per precision: its ceiling and how it was measured, or why there is none.
+    pub(crate) fn print(&self) {
+        for (precision, ceiling, count) in [
+            (Precision::F32, self.f32, self.counts[0]),
+            (Precision::Bf16, self.bf16, self.counts[1]),
+        ] {
+            if let Some(c) = ceiling {
+                println!(
+                    "{precision} ceiling: {:.1} GFLOP/s, {} alone on {} threads at once ({:.1} each), the highest of {count} measurements in this run",
+                    c.gflops,
+                    c.unit.instruction(),
+                    c.threads,
+                    c.gflops_per_thread()
+                );
+            }
+        }
+        for (precision, why) in &self.missing {
+            println!("{precision} ceiling: none measured ({why})");
+        }
     }
 }
 
@@ -238,6 +321,17 @@ fn proc_status_kib(field: &str) -> Option<u64> {
 /// [`peak_rss_bytes`] covers only what runs after. Returns false where that is not possible.
 pub(crate) fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
+/// `x` with at least three significant digits and at least one decimal: `1846.0`, `73.7`,
+/// `0.0123`. Floors and times of the tiny presets are small fractions of what the 1.7B's are.
+pub(crate) fn digits3(x: f64) -> String {
+    let decimals = if x.is_finite() && x > 0.0 {
+        (2 - x.log10().floor() as i64).clamp(1, 12) as usize
+    } else {
+        1
+    };
+    format!("{x:.decimals$}")
 }
 
 pub(crate) fn mib(bytes: u64) -> f64 {

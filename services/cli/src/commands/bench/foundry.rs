@@ -24,8 +24,8 @@ use vla_runtime::{KernelKind, Precision};
 
 use super::torch::{self, TorchRun, TorchServer};
 use super::{
-    check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, threads, Args, GemmBaseline,
-    Work,
+    check_weights, compute_label, digits3, mib, peak_rss_bytes, reset_peak_rss, threads, Args,
+    Ceilings, GemmBaseline, Work,
 };
 
 /// The stages, in pipeline order.
@@ -110,6 +110,8 @@ pub(crate) fn stage_work(
 pub(crate) struct Measured {
     /// `f32 on avx512f`, `bf16 on amx`, `torch fp32`, `torch bf16 autocast`.
     pub label: String,
+    /// The arithmetic of its products (torch's bf16 autocast: bf16).
+    pub precision: Precision,
     /// Requests in the batch.
     pub batch: usize,
     /// Seconds per stage, in [`STAGES`] order; `None` for a stage not run.
@@ -175,6 +177,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
 
     let mut results: Vec<Measured> = Vec::new();
     let mut pairs: Vec<Pairing> = Vec::new();
+    let mut ceilings = Ceilings::default();
     for &precision in &args.precision {
         // The torch mode of the same arithmetic runs right after each of this precision's
         // replans, loaded (in its own process) before this precision's model.
@@ -241,6 +244,8 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
                 torch.replan(b)?;
             }
             for _ in 0..args.repeats.max(1) {
+                // The torch round that follows runs the same arithmetic on the same CPU.
+                ceilings.measure(precision);
                 let round = replan(args, &cfg, &stages, b)?;
                 for (best, t) in fastest.iter_mut().zip(round) {
                     *best = t.map(|t| best.map_or(t, |b: f64| b.min(t)));
@@ -268,6 +273,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
             );
             results.push(Measured {
                 label: label.clone(),
+                precision,
                 batch: b,
                 stages: fastest,
                 total,
@@ -306,15 +312,77 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
             let mut theirs = None;
             torch.replan(b)?; // untimed, as above
             for _ in 0..args.repeats.max(1) {
+                ceilings.measure(torch::precision_of(mode)?);
                 theirs = Some(faster(theirs, torch.replan(b)?));
             }
             results.extend(theirs);
         }
         torch.finish()?;
     }
-    print_table(args, &cfg, seq, &results)?;
+    print_table(args, &cfg, seq, &results, &ceilings)?;
     print_pairings(&pairs);
+    print_floors(args, &cfg, seq, &results, &ceilings);
     Ok(ExitCode::SUCCESS)
+}
+
+/// The work of `r`'s whole replan: every stage it ran.
+fn replan_work(args: &Args, cfg: &FoundryVlaConfig, seq: usize, r: &Measured) -> Work {
+    let mut all = Work::default();
+    for (i, s) in STAGES.iter().enumerate() {
+        if r.stages[i].is_some() {
+            let w = stage_work(cfg, s, r.batch, seq, args.flow_steps);
+            all.gemms.extend(w.gemms);
+            all.other_flops += w.other_flops;
+        }
+    }
+    all
+}
+
+/// The ceilings, then per batch and precision the shortest replan they allow: its FLOPs at the
+/// ceiling. No implementation's replan is shorter on this CPU, so a torch mode's time over that
+/// floor is the largest speed-up over it that any implementation could show here.
+fn print_floors(
+    args: &Args,
+    cfg: &FoundryVlaConfig,
+    seq: usize,
+    results: &[Measured],
+    ceilings: &Ceilings,
+) {
+    println!();
+    ceilings.print();
+    for &b in &args.batch {
+        for precision in [Precision::F32, Precision::Bf16] {
+            let (Some(ceiling), Some(first)) = (
+                ceilings.of(precision),
+                results
+                    .iter()
+                    .find(|r| r.batch == b && r.precision == precision),
+            ) else {
+                continue;
+            };
+            let flops = replan_work(args, cfg, seq, first).flops();
+            let floor = flops / (ceiling.gflops * 1e9);
+            let mut line = format!(
+                "batch {b}, {precision}: {} GFLOP at the ceiling take at least {} ms",
+                digits3(flops / 1e9),
+                digits3(floor * 1e3)
+            );
+            for r in results
+                .iter()
+                .filter(|r| r.batch == b && r.precision == precision)
+            {
+                let (ms, over) = (digits3(r.total * 1e3), r.total / floor);
+                line += &match r.rust {
+                    true => format!("; {} took {ms} ms ({over:.2}× that)", r.label),
+                    false => format!(
+                        "; {} took {ms} ms, so nothing can run more than {over:.2}× faster than it here",
+                        r.label
+                    ),
+                };
+            }
+            println!("{line}");
+        }
+    }
 }
 
 /// The torch mode with the same arithmetic as `precision`.
@@ -482,6 +550,7 @@ fn print_table(
     cfg: &FoundryVlaConfig,
     seq: usize,
     results: &[Measured],
+    ceilings: &Ceilings,
 ) -> Result<()> {
     let mut baseline = GemmBaseline::new(args.repeats);
     let torch_labels: Vec<String> = results
@@ -496,8 +565,8 @@ fn print_table(
         });
     println!();
     let mut header = format!(
-        "{:<22} {:>5} {:>7} {:>10} {:>10} {:>8} {:>8}",
-        "mode", "batch", "stage", "time ms", "ms/req", "GFLOP", "GFLOP/s"
+        "{:<22} {:>5} {:>7} {:>10} {:>10} {:>8} {:>8} {:>7}",
+        "mode", "batch", "stage", "time ms", "ms/req", "GFLOP", "GFLOP/s", "of CPU"
     );
     if !args.no_gemm_baseline {
         header += &format!(" {:>10}", "vs GEMM");
@@ -527,26 +596,19 @@ fn print_table(
                 let work = if si < 3 {
                     stage_work(cfg, stage, b, seq, args.flow_steps)
                 } else {
-                    let mut all = Work::default();
-                    for (i, s) in STAGES.iter().enumerate() {
-                        if r.stages[i].is_some() {
-                            let w = stage_work(cfg, s, b, seq, args.flow_steps);
-                            all.gemms.extend(w.gemms);
-                            all.other_flops += w.other_flops;
-                        }
-                    }
-                    all
+                    replan_work(args, cfg, seq, r)
                 };
                 let rate = work.flops() / secs / 1e9;
                 let mut line = format!(
-                    "{:<22} {:>5} {:>7} {:>10.1} {:>10.1} {:>8.1} {:>8.1}",
+                    "{:<22} {:>5} {:>7} {:>10.1} {:>10.1} {:>8.1} {:>8.1} {:>7}",
                     r.label,
                     b,
                     stage,
                     secs * 1e3,
                     secs * 1e3 / b as f64,
                     work.flops() / 1e9,
-                    rate
+                    rate,
+                    ceilings.share(r.precision, rate)
                 );
                 if !args.no_gemm_baseline {
                     let cell = if r.rust {
@@ -578,6 +640,7 @@ fn print_table(
     }
     println!();
     println!("× torch X = torch X's time / this mode's time (above 1: faster than torch X).");
+    println!("of CPU = GFLOP/s / the CPU's arithmetic ceiling for that precision, measured in this run (below).");
     if !args.no_gemm_baseline {
         println!("vs GEMM = achieved rate / a plain GEMM on the same products (faer f32, or the bf16 Linear on the same kernel).");
     }

@@ -14,6 +14,7 @@ use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 
 use anyhow::{bail, Context, Result};
 use serde_json::Value;
+use vla_runtime::Precision;
 
 use super::foundry::{Measured, STAGES};
 
@@ -42,6 +43,15 @@ pub(crate) fn label(mode: &str) -> Result<&'static str> {
         "bf16" => Ok("torch bf16 autocast"),
         _ => bail!("--torch-modes takes fp32 and/or bf16, got `{mode}`"),
     }
+}
+
+/// The arithmetic of a torch mode's products: autocast runs them in bf16.
+pub(crate) fn precision_of(mode: &str) -> Result<Precision> {
+    label(mode)?;
+    Ok(match mode {
+        "fp32" => Precision::F32,
+        _ => Precision::Bf16,
+    })
 }
 
 /// A running baseline process of one torch mode.
@@ -151,6 +161,7 @@ impl TorchServer {
         }
         Ok(Measured {
             label: self.label.to_owned(),
+            precision: precision_of(&self.mode)?,
             batch,
             stages,
             total: num("total").context("total in the baseline's results")?,

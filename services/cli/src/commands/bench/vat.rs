@@ -17,7 +17,7 @@ use vla_runtime::Precision;
 
 use super::{
     best_of, check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, rss_bytes, threads,
-    Args, GemmBaseline, Work,
+    Args, Ceilings, GemmBaseline, Work,
 };
 
 /// The products and attention FLOPs of one forward at batch `b`.
@@ -57,6 +57,7 @@ pub(crate) fn vat_work(cfg: &VatConfig, b: usize, film_unfolded: bool) -> Work {
 
 struct Row {
     label: String,
+    precision: Precision,
     batch: usize,
     film: &'static str,
     secs: f64,
@@ -109,6 +110,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
 
     let mut rows = Vec::new();
     let mut rss = Vec::new();
+    let mut ceilings = Ceilings::default();
     for &precision in &args.precision {
         // The previous precision's model is dropped: hand its memory back before measuring.
         vla_runtime::alloc::release_free_memory();
@@ -141,6 +143,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
                     })
                     .collect();
                 let mut failed = None;
+                ceilings.measure(precision);
                 let t = best_of(args.repeats, || {
                     if let Err(e) = model.forward(&batch, None) {
                         failed = Some(e);
@@ -157,6 +160,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
                 );
                 rows.push(Row {
                     label: label.clone(),
+                    precision,
                     batch: b,
                     film,
                     secs,
@@ -172,7 +176,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
     let kernel = vla_runtime::bf16_kernel().ok();
     println!();
     println!(
-        "{:<16} {:>5} {:>9} {:>11} {:>12} {:>8} {:>9} {:>11} {:>8} {:>11} {:>8}",
+        "{:<16} {:>5} {:>9} {:>11} {:>12} {:>8} {:>9} {:>7} {:>11} {:>8} {:>11} {:>8}",
         "compute",
         "batch",
         "FiLM",
@@ -180,6 +184,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
         "ms/request",
         "GFLOP",
         "GFLOP/s",
+        "of CPU",
         "faer GF/s",
         "ratio",
         "bf16 GF/s",
@@ -200,7 +205,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
         let cell = |r: Option<f64>| r.map_or("-".to_owned(), |r| format!("{r:.1}"));
         let ratio = |r: Option<f64>| r.map_or("-".to_owned(), |r| format!("{:.2}", rate / r));
         println!(
-            "{:<16} {:>5} {:>9} {:>11.1} {:>12.1} {:>8.1} {:>9.1} {:>11} {:>8} {:>11} {:>8}",
+            "{:<16} {:>5} {:>9} {:>11.1} {:>12.1} {:>8.1} {:>9.1} {:>7} {:>11} {:>8} {:>11} {:>8}",
             row.label,
             row.batch,
             row.film,
@@ -208,12 +213,17 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
             row.secs * 1e3 / row.batch as f64,
             row.work.flops() / 1e9,
             rate,
+            ceilings.share(row.precision, rate),
             cell(faer),
             ratio(faer),
             cell(bf16),
             ratio(bf16)
         );
     }
+    println!(
+        "of CPU = GFLOP/s / the CPU's arithmetic ceiling for that precision, measured in this run:"
+    );
+    ceilings.print();
     println!();
     let unfolded_vs_folded = |label: &str, b: usize| {
         let find = |film: &str| {
