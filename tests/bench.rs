@@ -1,6 +1,6 @@
 //! `vla-mesh bench` through the real binary, on the tiny Foundry-VLA preset: the table's share
-//! of the CPU and the floors below it must follow from the ceilings the same run printed, and bad
-//! arguments are refused with a message naming them.
+//! of the CPU and the roofline floors below it must follow from the ceilings and the FLOPs the
+//! same run printed, and bad arguments are refused with a message naming them.
 //!
 //! Nothing here judges speed (that is BENCHMARKS.md's job); what is checked is that the numbers
 //! printed are consistent with each other, on whatever kernels this machine has.
@@ -86,20 +86,34 @@ fn shares_and_floors_follow_from_the_ceilings_of_the_same_run() {
     }
     assert_eq!(ceilings.len(), 2, "ceiling lines missing:\n{stdout}");
 
+    let memory = stdout.lines().find(|l| l.starts_with("memory: "));
+    let memory_measured = match memory {
+        Some(l) if l.contains(" GB/s read on ") => true,
+        Some(l) if l.contains("none measured (") => false,
+        _ => panic!("no memory line:\n{stdout}"),
+    };
+
     // Table rows: `<precision> on <kernel> batch stage time ms/req GFLOP GFLOP/s share MiB`.
     let header = stdout
         .lines()
         .find(|l| l.starts_with("mode "))
         .expect("table header");
     assert!(header.contains("of CPU"), "{header}");
-    let mut rows = 0;
+    // GFLOP per (precision, batch, stage), for the floors below.
+    let mut gflop: HashMap<(String, String, String), f64> = HashMap::new();
     for line in stdout.lines() {
         let cells: Vec<&str> = line.split_whitespace().collect();
         if cells.len() != 11 || cells[1] != "on" || !ceilings.contains_key(cells[0]) {
             continue;
         }
-        rows += 1;
+        let work: f64 = cells[7].parse().expect("GFLOP");
         let rate: f64 = cells[8].parse().expect("GFLOP/s");
+        let key = (
+            cells[0].to_owned(),
+            cells[3].to_owned(),
+            cells[4].to_owned(),
+        );
+        assert!(gflop.insert(key, work).is_none(), "two rows like {line}");
         match ceilings[cells[0]] {
             Some(c) => {
                 let share: f64 = cells[9].trim_end_matches('%').parse().expect("share");
@@ -112,26 +126,51 @@ fn shares_and_floors_follow_from_the_ceilings_of_the_same_run() {
         }
     }
     // Two precisions × two batch sizes × three stages and the total.
-    assert_eq!(rows, 16, "{stdout}");
+    assert_eq!(gflop.len(), 16, "{stdout}");
 
-    // Floors: `batch B, P: G GFLOP at the ceiling take at least F ms; LABEL took T ms (R× that)`.
+    // `batch B, P: floor F ms = vision X (compute) + llm Y (memory) + flow Z (…); LABEL took T ms
+    // (R× the floor)`: the sum of the stages, each no shorter than its FLOPs at the ceiling and
+    // equal to them where compute bounds it.
     let mut floors = 0;
-    for line in stdout
-        .lines()
-        .filter(|l| l.contains("at the ceiling take at least"))
-    {
+    for line in stdout.lines().filter(|l| l.contains(": floor ")) {
         floors += 1;
-        let precision = line.split(": ").next().unwrap().rsplit(' ').next().unwrap();
+        let (head, rest) = line.split_once(": floor ").unwrap();
+        let (batch, precision) = head
+            .strip_prefix("batch ")
+            .and_then(|h| h.split_once(", "))
+            .unwrap_or_else(|| panic!("{line}"));
         let c = ceilings[precision].unwrap_or_else(|| panic!("a floor without a ceiling: {line}"));
-        let gflop = number_before(line, " GFLOP at");
-        let floor_ms = number_before(line, " ms;");
-        assert_near(floor_ms, gflop / c * 1e3, 0.005, line);
-        let took = number_before(line, " ms (");
-        let times = number_before(line, "× that");
-        assert_near(times, took / floor_ms, 0.01, line);
-        assert!(times >= 1.0, "faster than the ceiling allows: {line}");
+        let floor_ms = number_before(line, " ms =");
+        let (terms, took) = rest
+            .split_once(" ms = ")
+            .unwrap()
+            .1
+            .split_once("; ")
+            .unwrap();
+        let mut sum = 0.0;
+        for term in terms.split(" + ") {
+            let words: Vec<&str> = term.split(' ').collect();
+            assert_eq!(words.len(), 3, "{term} in {line}");
+            let ms: f64 = words[1].parse().expect("stage floor");
+            sum += ms;
+            let key = (precision.to_owned(), batch.to_owned(), words[0].to_owned());
+            let compute_ms = gflop[&key] / c * 1e3;
+            match words[2] {
+                "(compute)" => assert_near(ms, compute_ms, 0.01, line),
+                "(memory)" => assert!(ms >= compute_ms * 0.99, "{term} under its compute: {line}"),
+                other => panic!("{other} in {line}"),
+            }
+        }
+        assert_near(floor_ms, sum, 0.01, line);
+        let took_ms = number_before(took, " ms (");
+        let times = number_before(took, "× the floor");
+        assert_near(times, took_ms / floor_ms, 0.01, line);
+        assert!(times >= 1.0, "faster than the machine allows: {line}");
     }
-    let expected = ceilings.values().filter(|c| c.is_some()).count() * 2;
+    let expected = match memory_measured {
+        true => ceilings.values().filter(|c| c.is_some()).count() * 2,
+        false => 0,
+    };
     assert_eq!(floors, expected, "{stdout}");
 }
 

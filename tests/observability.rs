@@ -688,3 +688,28 @@ fn deploy_and_dashboard_files_parse_and_agree_with_each_other() {
     assert!(configs.len() >= 7, "zenoh configs found: {}", configs.len());
     static_checks::zenoh_configs_are_safe(&configs);
 }
+
+// The HTTP client's own tests live here, not in http.rs: tests/mesh.rs includes that file too,
+// and its tests would run twice.
+#[test]
+fn encode_leaves_unreserved_characters_and_escapes_the_rest() {
+    assert_eq!(
+        http::encode(r#"sum(rate(x{a=~"b|c"}[15s]))"#),
+        "sum%28rate%28x%7Ba%3D~%22b%7Cc%22%7D%5B15s%5D%29%29"
+    );
+}
+
+#[test]
+fn chunked_bodies_are_joined_and_plain_ones_cut_at_their_length() {
+    let chunked =
+        b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n";
+    let a = http::parse_response(chunked).unwrap();
+    assert_eq!((a.status, a.body.as_str()), (200, "abcde"));
+    let plain = b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 9\r\n\r\nnot readyXYZ";
+    let a = http::parse_response(plain).unwrap();
+    assert_eq!((a.status, a.body.as_str()), (503, "not ready"));
+    assert!(
+        http::parse_response(b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n9\r\nab")
+            .is_err()
+    );
+}

@@ -47,7 +47,8 @@ pub fn get(port: u16, path: &str) -> Result<Answer, String> {
     parse_response(&raw).map_err(|e| format!("answer from {addr}{path}: {e}"))
 }
 
-fn parse_response(raw: &[u8]) -> Result<Answer, String> {
+/// The status and body of one raw answer (headers, then a plain or chunked body).
+pub fn parse_response(raw: &[u8]) -> Result<Answer, String> {
     let split = raw
         .windows(4)
         .position(|w| w == b"\r\n\r\n")
@@ -224,26 +225,4 @@ pub fn label_values(port: u16, label: &str, selector: &str) -> Result<Vec<String
         .iter()
         .filter_map(|v| v.as_str().map(str::to_owned))
         .collect())
-}
-
-#[test]
-fn encode_leaves_unreserved_characters_and_escapes_the_rest() {
-    assert_eq!(
-        encode(r#"sum(rate(x{a=~"b|c"}[15s]))"#),
-        "sum%28rate%28x%7Ba%3D~%22b%7Cc%22%7D%5B15s%5D%29%29"
-    );
-}
-
-#[test]
-fn chunked_bodies_are_joined_and_plain_ones_cut_at_their_length() {
-    let chunked =
-        b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n";
-    let a = parse_response(chunked).unwrap();
-    assert_eq!((a.status, a.body.as_str()), (200, "abcde"));
-    let plain = b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 9\r\n\r\nnot readyXYZ";
-    let a = parse_response(plain).unwrap();
-    assert_eq!((a.status, a.body.as_str()), (503, "not ready"));
-    assert!(
-        parse_response(b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n9\r\nab").is_err()
-    );
 }

@@ -1,10 +1,13 @@
-//! The arithmetic ceiling of this CPU: the rate of its dot-product or FMA instruction alone, on
-//! register operands, on as many threads as asked, measured now.
+//! The ceilings of this machine, measured now: the rate of its dot-product or FMA instruction
+//! alone on register operands, and the rate at which it reads memory, on as many threads as
+//! asked.
 //!
-//! Owns [`measure_ceiling`]. In: a [`Unit`] (a bf16 kernel's instruction, or the f32 FMA) and a
-//! thread count. Out: a [`Ceiling`] in GFLOP/s. A product cannot beat this rate on this machine,
-//! so a stage's GFLOP/s over it says how much of the CPU the stage uses, and a replan's FLOPs
-//! over it is the shortest that replan can take. Both hold while the host's clock moves (it
+//! Owns [`measure_ceiling`] and [`measure_read_bandwidth`]. In: a [`Unit`] (a bf16 kernel's
+//! instruction, or the f32 FMA) or a buffer size, and a thread count. Out: a [`Ceiling`] in
+//! GFLOP/s, a [`Bandwidth`] in GB/s. A product cannot beat the first, nor read its weights faster
+//! than the second, so a stage's GFLOP/s over the ceiling says how much of the CPU it uses, and
+//! the longer of its FLOPs at the ceiling and its weight reads at the bandwidth is the shortest
+//! the stage can take (a roofline). Both hold while the host's clock moves (it
 //! did, by 1.4×, within minutes on the machine of BENCHMARKS.md's fifteenth round) as long as
 //! the ceiling is measured in the same run; `vla-mesh bench` does that.
 //!
@@ -44,6 +47,7 @@ impl Unit {
 impl std::fmt::Display for Unit {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
+            Unit::Bf16(KernelKind::Portable) => f.write_str("bf16 (portable)"),
             Unit::Bf16(kind) => write!(f, "bf16 ({}, {kind})", self.instruction()),
             Unit::F32Fma => write!(f, "f32 ({})", self.instruction()),
         }
@@ -68,7 +72,7 @@ impl Ceiling {
     }
 }
 
-/// Most threads [`measure_ceiling`] starts.
+/// Most threads [`measure_ceiling`] and [`measure_read_bandwidth`] start.
 const MAX_THREADS: usize = 1024;
 
 /// Runs `unit`'s loop on `threads` threads at once, best of three runs of about 25 ms each, and
@@ -77,33 +81,117 @@ const MAX_THREADS: usize = 1024;
 /// Errors: [`KernelError::Dimension`] for `threads` outside `1..=1024`;
 /// [`KernelError::Unavailable`] when the unit's kernel cannot run here (for AMX that includes
 /// the Linux tile permission); [`KernelError::NoCeiling`] for the portable kernel, which has no
-/// dot-product instruction; [`KernelError::F32Unavailable`] for the FMA without AVX-512F.
+/// dot-product instruction, or when the threads cannot be started;
+/// [`KernelError::F32Unavailable`] for the FMA without AVX-512F.
 pub fn measure_ceiling(unit: Unit, threads: usize) -> Result<Ceiling, KernelError> {
-    if !(1..=MAX_THREADS).contains(&threads) {
-        return Err(KernelError::Dimension {
-            name: "threads",
-            value: threads,
-            min: 1,
-            max: MAX_THREADS,
-        });
-    }
+    check_threads(threads)?;
     let (run, flops_per_thread) = loops::for_unit(unit)?;
-    let seconds = (0..3)
-        .map(|_| {
-            let start = Instant::now();
-            std::thread::scope(|scope| {
-                for _ in 0..threads {
-                    scope.spawn(run);
-                }
-            });
-            start.elapsed().as_secs_f64()
+    let mut seconds = f64::INFINITY;
+    for _ in 0..3 {
+        let start = Instant::now();
+        std::thread::scope(|scope| {
+            (0..threads).try_for_each(|_| {
+                std::thread::Builder::new()
+                    .name("vla-ceiling".into())
+                    .spawn_scoped(scope, run)
+                    .map(drop)
+            })
         })
-        .fold(f64::INFINITY, f64::min);
+        .map_err(|e| KernelError::NoCeiling {
+            unit: unit.to_string(),
+            reason: format!("could not start {threads} threads: {e}"),
+        })?;
+        seconds = seconds.min(start.elapsed().as_secs_f64());
+    }
     Ok(Ceiling {
         unit,
         threads,
         gflops: flops_per_thread * threads as f64 / seconds.max(1e-9) / 1e9,
     })
+}
+
+/// A measured memory read rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Bandwidth {
+    /// Threads that read at once, each its own contiguous share.
+    pub threads: usize,
+    /// Bytes read per pass, all threads together.
+    pub bytes: usize,
+    /// GB/s (10⁹ bytes) of all threads together.
+    pub gb_per_s: f64,
+}
+
+/// Smallest buffer [`measure_read_bandwidth`] takes: 256 MiB, eight times the largest L3 cache
+/// of the machines this ran on, so that the reads come from memory.
+pub const MIN_BANDWIDTH_BYTES: usize = 256 << 20;
+/// Largest buffer [`measure_read_bandwidth`] allocates.
+const MAX_BANDWIDTH_BYTES: usize = 16 << 30;
+
+/// Writes a buffer of `bytes` (every page, so none maps to the kernel's shared zero page), then
+/// reads it on `threads` threads at once, each summing its own contiguous share, best of three
+/// passes; the buffer is freed before returning.
+///
+/// Plain Rust: a sum of `u64` words is vectorised by the compiler, and even 16-byte loads at two
+/// per cycle outrun any memory a core can reach, so no assembly is needed here.
+///
+/// Errors: [`KernelError::Dimension`] for `threads` outside `1..=1024` or `bytes` outside
+/// [`MIN_BANDWIDTH_BYTES`] to 16 GiB; [`KernelError::NoCeiling`] when the buffer cannot be
+/// allocated or the threads cannot be started.
+pub fn measure_read_bandwidth(bytes: usize, threads: usize) -> Result<Bandwidth, KernelError> {
+    check_threads(threads)?;
+    if !(MIN_BANDWIDTH_BYTES..=MAX_BANDWIDTH_BYTES).contains(&bytes) {
+        return Err(KernelError::Dimension {
+            name: "bytes",
+            value: bytes,
+            min: MIN_BANDWIDTH_BYTES,
+            max: MAX_BANDWIDTH_BYTES,
+        });
+    }
+    let refused = |reason: String| KernelError::NoCeiling {
+        unit: "memory reads".into(),
+        reason,
+    };
+    let words = bytes / 8;
+    let mut buffer: Vec<u64> = Vec::new();
+    buffer
+        .try_reserve_exact(words)
+        .map_err(|e| refused(format!("could not allocate {bytes} bytes: {e}")))?;
+    buffer.extend((0..words as u64).map(|i| i.wrapping_mul(0x9E37_79B9_7F4A_7C15)));
+    let share = words.div_ceil(threads);
+    let mut seconds = f64::INFINITY;
+    for _ in 0..3 {
+        let start = Instant::now();
+        std::thread::scope(|scope| {
+            buffer.chunks(share).try_for_each(|chunk| {
+                std::thread::Builder::new()
+                    .name("vla-bandwidth".into())
+                    .spawn_scoped(scope, move || {
+                        std::hint::black_box(chunk.iter().fold(0u64, |a, &w| a.wrapping_add(w)))
+                    })
+                    .map(drop)
+            })
+        })
+        .map_err(|e| refused(format!("could not start {threads} threads: {e}")))?;
+        seconds = seconds.min(start.elapsed().as_secs_f64());
+    }
+    Ok(Bandwidth {
+        threads,
+        bytes: words * 8,
+        gb_per_s: (words * 8) as f64 / seconds.max(1e-9) / 1e9,
+    })
+}
+
+fn check_threads(threads: usize) -> Result<(), KernelError> {
+    if (1..=MAX_THREADS).contains(&threads) {
+        Ok(())
+    } else {
+        Err(KernelError::Dimension {
+            name: "threads",
+            value: threads,
+            min: 1,
+            max: MAX_THREADS,
+        })
+    }
 }
 
 #[cfg(target_arch = "x86_64")]

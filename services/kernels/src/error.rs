@@ -74,12 +74,14 @@ pub enum KernelError {
         /// What detection found missing (CPU flag, OS permission, architecture).
         reason: String,
     },
-    /// A unit has no instruction whose rate could be measured ([`crate::measure_ceiling`]).
-    #[error("no arithmetic ceiling to measure for {unit}: {reason}")]
+    /// No ceiling could be measured ([`crate::measure_ceiling`], [`crate::measure_read_bandwidth`]):
+    /// the unit has no instruction to time (the portable kernel), the buffer could not be
+    /// allocated, or the threads could not be started.
+    #[error("no arithmetic ceiling measured for {unit}: {reason}")]
     NoCeiling {
         /// The unit asked for.
         unit: String,
-        /// Why it has none.
+        /// Why.
         reason: String,
     },
     /// The f32 kernel was called on a machine without AVX-512F.

@@ -46,6 +46,8 @@
 //! [`measure_ceiling`] times a kernel's dot-product instruction (or the f32 FMA) alone on register
 //! operands, on as many threads as asked: the rate no product can beat on this machine, measured
 //! now, so that a stage's rate can be read as a fraction of the CPU (`vla-mesh bench` prints it).
+//! [`measure_read_bandwidth`] times reads of a buffer much larger than the caches: the rate no
+//! product can stream its weights at.
 //!
 //! # Numerics
 //!
@@ -115,7 +117,9 @@ mod portable;
 mod sgemm;
 mod split;
 
-pub use ceiling::{measure_ceiling, Ceiling, Unit};
+pub use ceiling::{
+    measure_ceiling, measure_read_bandwidth, Bandwidth, Ceiling, Unit, MIN_BANDWIDTH_BYTES,
+};
 pub use error::KernelError;
 pub use pack::PackedWeight;
 pub use sgemm::{f32_kernel_available, matmul_f32, PackedF32};

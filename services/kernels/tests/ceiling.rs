@@ -1,10 +1,12 @@
-//! The arithmetic ceilings: every unit this CPU has gives a rate, every other says why not.
+//! The machine's ceilings: every arithmetic unit this CPU has gives a rate, every other says why
+//! not; memory reads give a rate.
 //!
 //! Rates are only checked to be finite and positive: how fast a core is belongs to the benchmarks
 //! (`vla-mesh bench`, `examples/avx512_probe.rs`), not to a test on a shared machine.
 
 use vla_kernels::{
-    available_kernels, f32_kernel_available, measure_ceiling, KernelError, KernelKind, Unit,
+    available_kernels, f32_kernel_available, measure_ceiling, measure_read_bandwidth, KernelError,
+    KernelKind, Unit, MIN_BANDWIDTH_BYTES,
 };
 
 #[test]
@@ -73,6 +75,29 @@ fn thread_counts_outside_one_to_1024_are_typed_errors() {
                 max,
             }) => assert_eq!((name, value, min, max), ("threads", threads, 1, 1024)),
             other => panic!("{threads} threads: {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn memory_reads_have_a_rate_and_bad_sizes_are_typed_errors() {
+    let b = measure_read_bandwidth(MIN_BANDWIDTH_BYTES, 2).expect("bandwidth");
+    assert_eq!((b.threads, b.bytes), (2, MIN_BANDWIDTH_BYTES));
+    assert!(b.gb_per_s.is_finite() && b.gb_per_s > 0.0, "{b:?}");
+    println!("read bandwidth: {:.1} GB/s", b.gb_per_s);
+    for (bytes, threads, name) in [
+        (MIN_BANDWIDTH_BYTES - 8, 1, "bytes"),
+        (usize::MAX, 1, "bytes"),
+        (MIN_BANDWIDTH_BYTES, 0, "threads"),
+    ] {
+        match measure_read_bandwidth(bytes, threads) {
+            Err(KernelError::Dimension {
+                name: got, value, ..
+            }) => {
+                assert_eq!(got, name);
+                assert_eq!(value, if name == "bytes" { bytes } else { threads });
+            }
+            other => panic!("{bytes} bytes on {threads} threads: {other:?}"),
         }
     }
 }

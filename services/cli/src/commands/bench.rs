@@ -40,6 +40,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use faer::{Accum, Mat, Par};
+use vla_kernels::{measure_read_bandwidth, Bandwidth, MIN_BANDWIDTH_BYTES};
 use vla_runtime::layers::Linear;
 use vla_runtime::{arithmetic_ceiling, Ceiling, KernelKind, Precision};
 
@@ -137,33 +138,70 @@ impl Work {
     pub(crate) fn flops(&self) -> f64 {
         self.gemm_flops() + self.other_flops
     }
+
+    /// Bytes of weights the products read, each weight once per product: the least memory
+    /// traffic of the stage (activations and caches aside).
+    pub(crate) fn weight_bytes(&self, precision: Precision) -> f64 {
+        let per_weight = match precision {
+            Precision::F32 => 4.0,
+            Precision::Bf16 => 2.0,
+        };
+        self.gemms
+            .iter()
+            .map(|&(_, k, n, t)| per_weight * (k * n * t) as f64)
+            .sum()
+    }
 }
+
+/// A precision's index in [`Ceilings`]' per-precision arrays.
+fn slot_of(precision: Precision) -> usize {
+    match precision {
+        Precision::F32 => 0,
+        Precision::Bf16 => 1,
+    }
+}
+
+/// Shortest time between two measurements of one precision's ceiling.
+const CEILING_EVERY: Duration = Duration::from_secs(1);
 
 /// The arithmetic ceiling of each precision on this CPU ([`arithmetic_ceiling`], on the bench's
 /// threads), measured again before every timed round; each keeps the highest of its
 /// measurements, the one taken at the fastest clock. Rows are the fastest of their rounds, so a
 /// row's share of its ceiling compares best with best. The loop is about 80 ms of one instruction
-/// on register operands, short against a round.
+/// on register operands, so it is skipped when the last one of its precision was less than
+/// [`CEILING_EVERY`] ago (the flow head alone takes 200 ms a round). The memory read rate is measured when no model
+/// is loaded ([`Ceilings::measure_memory`]), since its buffer would count in a peak RSS.
 #[derive(Default)]
 pub(crate) struct Ceilings {
     f32: Option<Ceiling>,
     bf16: Option<Ceiling>,
-    /// Measurements taken, per precision (f32, bf16).
-    counts: [usize; 2],
-    /// Why a precision has no ceiling here, when it has none.
-    missing: Vec<(Precision, String)>,
+    /// Measurements taken, per precision (f32, bf16), and of memory.
+    counts: [usize; 3],
+    /// When each precision's was last measured.
+    last: [Option<Instant>; 2],
+    memory: Option<Bandwidth>,
+    /// Why a precision (or memory, `None`) has no ceiling here, when it has none.
+    missing: Vec<(Option<Precision>, String)>,
 }
 
 impl Ceilings {
     fn slot(&mut self, precision: Precision) -> (&mut Option<Ceiling>, &mut usize) {
-        match precision {
-            Precision::F32 => (&mut self.f32, &mut self.counts[0]),
-            Precision::Bf16 => (&mut self.bf16, &mut self.counts[1]),
-        }
+        let i = slot_of(precision);
+        let best = match precision {
+            Precision::F32 => &mut self.f32,
+            Precision::Bf16 => &mut self.bf16,
+        };
+        (best, &mut self.counts[i])
     }
 
-    /// Measures `precision`'s ceiling now and keeps it if it is the highest so far.
+    /// Measures `precision`'s ceiling now, unless it was measured less than [`CEILING_EVERY`]
+    /// ago, and keeps it if it is the highest so far.
     pub(crate) fn measure(&mut self, precision: Precision) {
+        let last = &mut self.last[slot_of(precision)];
+        if last.is_some_and(|t| t.elapsed() < CEILING_EVERY) {
+            return;
+        }
+        *last = Some(Instant::now());
         match arithmetic_ceiling(precision, threads()) {
             Ok(now) => {
                 let (best, count) = self.slot(precision);
@@ -173,11 +211,30 @@ impl Ceilings {
                 }
             }
             Err(e) => {
-                if !self.missing.iter().any(|(p, _)| *p == precision) {
-                    self.missing.push((precision, e.to_string()));
+                if !self.missing.iter().any(|(p, _)| *p == Some(precision)) {
+                    self.missing.push((Some(precision), e.to_string()));
                 }
             }
         }
+    }
+
+    /// Measures the memory read rate over a buffer far larger than the caches and keeps it if
+    /// it is the highest so far.
+    pub(crate) fn measure_memory(&mut self) {
+        match measure_read_bandwidth(2 * MIN_BANDWIDTH_BYTES, threads()) {
+            Ok(now) => {
+                self.counts[2] += 1;
+                if self.memory.is_none_or(|m| now.gb_per_s > m.gb_per_s) {
+                    self.memory = Some(now);
+                }
+            }
+            Err(e) => self.missing.push((None, e.to_string())),
+        }
+    }
+
+    /// The highest memory read rate measured so far.
+    pub(crate) fn memory(&self) -> Option<Bandwidth> {
+        self.memory
     }
 
     /// The highest ceiling of `precision` measured so far.
@@ -211,8 +268,20 @@ impl Ceilings {
                 );
             }
         }
-        for (precision, why) in &self.missing {
-            println!("{precision} ceiling: none measured ({why})");
+        if let Some(m) = self.memory {
+            println!(
+                "memory: {:.1} GB/s read on {} threads at once, over {} MiB, the highest of {} measurements in this run",
+                m.gb_per_s,
+                m.threads,
+                m.bytes >> 20,
+                self.counts[2]
+            );
+        }
+        for (what, why) in &self.missing {
+            match what {
+                Some(precision) => println!("{precision} ceiling: none measured ({why})"),
+                None => println!("memory: none measured ({why})"),
+            }
         }
     }
 }

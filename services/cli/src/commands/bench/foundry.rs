@@ -178,6 +178,8 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
     let mut results: Vec<Measured> = Vec::new();
     let mut pairs: Vec<Pairing> = Vec::new();
     let mut ceilings = Ceilings::default();
+    // Before any model is loaded, and again after the last is dropped (below).
+    ceilings.measure_memory();
     for &precision in &args.precision {
         // The torch mode of the same arithmetic runs right after each of this precision's
         // replans, loaded (in its own process) before this precision's model.
@@ -319,6 +321,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
         }
         torch.finish()?;
     }
+    ceilings.measure_memory();
     print_table(args, &cfg, seq, &results, &ceilings)?;
     print_pairings(&pairs);
     print_floors(args, &cfg, seq, &results, &ceilings);
@@ -338,9 +341,11 @@ fn replan_work(args: &Args, cfg: &FoundryVlaConfig, seq: usize, r: &Measured) ->
     all
 }
 
-/// The ceilings, then per batch and precision the shortest replan they allow: its FLOPs at the
-/// ceiling. No implementation's replan is shorter on this CPU, so a torch mode's time over that
-/// floor is the largest speed-up over it that any implementation could show here.
+/// The ceilings, then per batch and precision the shortest replan they allow (a roofline): each
+/// stage takes at least the longer of its FLOPs at the arithmetic ceiling and its weight reads at
+/// the memory rate, and the replan at least their sum. No implementation's replan is shorter on
+/// this machine, so a torch mode's time over that floor is the largest speed-up over it that any
+/// implementation could show here.
 fn print_floors(
     args: &Args,
     cfg: &FoundryVlaConfig,
@@ -350,6 +355,10 @@ fn print_floors(
 ) {
     println!();
     ceilings.print();
+    let Some(memory) = ceilings.memory() else {
+        return;
+    };
+    println!("Floors: per stage, the longer of its FLOPs at the ceiling (compute) and its weights read once per product at the memory rate (memory).");
     for &b in &args.batch {
         for precision in [Precision::F32, Precision::Bf16] {
             let (Some(ceiling), Some(first)) = (
@@ -360,12 +369,26 @@ fn print_floors(
             ) else {
                 continue;
             };
-            let flops = replan_work(args, cfg, seq, first).flops();
-            let floor = flops / (ceiling.gflops * 1e9);
+            let mut floor = 0.0;
+            let mut parts = Vec::new();
+            for (i, stage) in STAGES.iter().enumerate() {
+                if first.stages[i].is_none() {
+                    continue;
+                }
+                let work = stage_work(cfg, stage, b, seq, args.flow_steps);
+                let compute = work.flops() / (ceiling.gflops * 1e9);
+                let reads = work.weight_bytes(precision) / (memory.gb_per_s * 1e9);
+                let (t, bound) = match compute >= reads {
+                    true => (compute, "compute"),
+                    false => (reads, "memory"),
+                };
+                floor += t;
+                parts.push(format!("{stage} {} ({bound})", digits3(t * 1e3)));
+            }
             let mut line = format!(
-                "batch {b}, {precision}: {} GFLOP at the ceiling take at least {} ms",
-                digits3(flops / 1e9),
-                digits3(floor * 1e3)
+                "batch {b}, {precision}: floor {} ms = {}",
+                digits3(floor * 1e3),
+                parts.join(" + ")
             );
             for r in results
                 .iter()
@@ -373,7 +396,7 @@ fn print_floors(
             {
                 let (ms, over) = (digits3(r.total * 1e3), r.total / floor);
                 line += &match r.rust {
-                    true => format!("; {} took {ms} ms ({over:.2}× that)", r.label),
+                    true => format!("; {} took {ms} ms ({over:.2}× the floor)", r.label),
                     false => format!(
                         "; {} took {ms} ms, so nothing can run more than {over:.2}× faster than it here",
                         r.label
@@ -600,13 +623,13 @@ fn print_table(
                 };
                 let rate = work.flops() / secs / 1e9;
                 let mut line = format!(
-                    "{:<22} {:>5} {:>7} {:>10.1} {:>10.1} {:>8.1} {:>8.1} {:>7}",
+                    "{:<22} {:>5} {:>7} {:>10.1} {:>10.1} {:>8} {:>8.1} {:>7}",
                     r.label,
                     b,
                     stage,
                     secs * 1e3,
                     secs * 1e3 / b as f64,
-                    work.flops() / 1e9,
+                    digits3(work.flops() / 1e9),
                     rate,
                     ceilings.share(r.precision, rate)
                 );
