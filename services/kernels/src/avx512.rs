@@ -15,6 +15,9 @@
 //! - **Cache blocking**: `K` in blocks of [`KC`] so the 4-strip slice of W (32 KiB) stays in L1 while
 //!   every row group of the block uses it; `N` in blocks of [`NC_STRIPS`] so the block's `out` stays in L2
 //!   across the `K` blocks.
+//! - **Prefetch**: with 7 to [`PREFETCH_MAX_ROWS`] rows, the first row group of each slice of W
+//!   prefetches the next slice into L2, one line per pair and strip, so the weights of small batches
+//!   stream from memory while a slice is computed instead of stalling its first row group.
 
 use crate::driver::Kernel;
 use crate::pack::{PackedWeight, Split, KTILE, STRIP};
@@ -28,6 +31,8 @@ const NC_STRIPS: usize = 32;
 const MR: usize = 6;
 /// Strips per register block.
 const NS: usize = 4;
+/// Most rows for which the first row group of each W slice prefetches the next slice into L2.
+const PREFETCH_MAX_ROWS: usize = 24 * MR;
 
 /// The AVX-512 BF16 kernel.
 pub(crate) struct Avx512Bf16;
@@ -203,12 +208,33 @@ unsafe fn compute_block(
     let wbase = w.data().as_ptr();
     // A product that does not accumulate starts from the weight's bias, or from zero without one.
     let bias = if accumulate { None } else { w.bias() };
+    // With a few row groups, the first reads each slice of W from memory and the others from
+    // L1, so the stream stalls on memory; prefetching the next slice into L2 while this one is
+    // computed hides that (issue 6: the flow head at batch 1, 15 rows, 1.1-1.2x; `cold_weights`).
+    // One row group has nothing to overlap the prefetches with, and many reuse each slice enough.
+    let prefetching = (MR + 1..=PREFETCH_MAX_ROWS).contains(&rows);
     for nb in (s0..s1).step_by(NC_STRIPS) {
         let ne = (nb + NC_STRIPS).min(s1);
         for kb in (0..k_pad).step_by(KC) {
             let pairs = KC.min(k_pad - kb) / 2;
             let load = accumulate || kb > 0;
             for sg in (nb..ne).step_by(NS) {
+                // The slice the loops visit next: the next strips, else the next k block of
+                // this column block, else the next column block.
+                let next = if !prefetching {
+                    None
+                } else if sg + NS < ne {
+                    Some((kb, sg + NS))
+                } else if kb + KC < k_pad {
+                    Some((kb + KC, nb))
+                } else if ne < s1 {
+                    Some((0, ne))
+                } else {
+                    None
+                };
+                let prefetch = next.map_or(std::ptr::null(), |(kb, sg)| {
+                    wbase.wrapping_add(sg * strip_len + kb * STRIP)
+                });
                 let ns = NS.min(ne - sg);
                 let mut masks = [0 as __mmask16; NS];
                 for (s, mask) in masks.iter_mut().enumerate().take(ns) {
@@ -227,6 +253,7 @@ unsafe fn compute_block(
                         b,
                         strip_len,
                         pairs,
+                        prefetch: if r0 == 0 { prefetch } else { std::ptr::null() },
                         out: o,
                         ldo: n,
                         masks,
@@ -251,6 +278,9 @@ struct MicroArgs {
     b: *const u16,
     strip_len: usize,
     pairs: usize,
+    /// The next slice of W, laid out as `b` (null: none): its line at pair `p` of strip `s` is
+    /// prefetched into L2 with this block's pair `p`. Only an address hint; never read.
+    prefetch: *const u16,
     out: *mut f32,
     ldo: usize,
     masks: [__mmask16; NS],
@@ -267,29 +297,33 @@ struct MicroArgs {
 #[target_feature(enable = "avx512f,avx512bf16")]
 unsafe fn dispatch(mr: usize, ns: usize, args: &MicroArgs) {
     macro_rules! by_strips {
-        ($r:literal) => {
+        ($r:literal, $p:literal) => {
             match ns {
-                1 => micro::<$r, 1>(args),
-                2 => micro::<$r, 2>(args),
-                3 => micro::<$r, 3>(args),
-                _ => micro::<$r, 4>(args),
+                1 => micro::<$r, 1, $p>(args),
+                2 => micro::<$r, 2, $p>(args),
+                3 => micro::<$r, 3, $p>(args),
+                _ => micro::<$r, 4, $p>(args),
             }
         };
     }
-    // SAFETY: forwarded; mr and ns are within 1..=MR and 1..=NS by construction.
+    // SAFETY: forwarded; mr and ns are within 1..=MR and 1..=NS by construction. Only full row
+    // groups prefetch (see `compute_block`), and a check per pair costs the 1-row block a fifth
+    // of its time, hence a variant of its own.
     unsafe {
-        match mr {
-            1 => by_strips!(1),
-            2 => by_strips!(2),
-            3 => by_strips!(3),
-            4 => by_strips!(4),
-            5 => by_strips!(5),
-            _ => by_strips!(6),
+        match (mr, args.prefetch.is_null()) {
+            (1, _) => by_strips!(1, false),
+            (2, _) => by_strips!(2, false),
+            (3, _) => by_strips!(3, false),
+            (4, _) => by_strips!(4, false),
+            (5, _) => by_strips!(5, false),
+            (_, true) => by_strips!(6, false),
+            (_, false) => by_strips!(6, true),
         }
     }
 }
 
-/// `out[R rows × S strips] (+)= a[R × 2·pairs] · b[S strips × pairs]`, accumulating in f32 registers.
+/// `out[R rows × S strips] (+)= a[R × 2·pairs] · b[S strips × pairs]`, accumulating in f32 registers;
+/// with `PREFETCH`, each pair also prefetches the same line of `args.prefetch` into L2.
 ///
 /// # Safety
 /// `a` readable for R rows of `2·pairs` bf16 at stride `lda`; `b` readable for S strips of `pairs` rows
@@ -297,7 +331,7 @@ unsafe fn dispatch(mr: usize, ns: usize, args: &MicroArgs) {
 /// a non-null `bias` readable for S·16 floats; AVX-512F and AVX-512 BF16 available.
 #[inline]
 #[target_feature(enable = "avx512f,avx512bf16")]
-unsafe fn micro<const R: usize, const S: usize>(args: &MicroArgs) {
+unsafe fn micro<const R: usize, const S: usize, const PREFETCH: bool>(args: &MicroArgs) {
     let mut acc = [[_mm512_setzero_ps(); S]; R];
     // SAFETY: every access stays inside the regions the contract names.
     unsafe {
@@ -318,6 +352,14 @@ unsafe fn micro<const R: usize, const S: usize>(args: &MicroArgs) {
             }
         }
         for p in 0..args.pairs {
+            if PREFETCH {
+                for s in 0..S {
+                    let line = args
+                        .prefetch
+                        .wrapping_add(s * args.strip_len + p * 2 * STRIP);
+                    _mm_prefetch::<_MM_HINT_T1>(line.cast());
+                }
+            }
             let mut bv: [__m512bh; S] =
                 [std::mem::transmute::<__m512i, __m512bh>(_mm512_setzero_si512()); S];
             for (s, v) in bv.iter_mut().enumerate() {
