@@ -93,7 +93,7 @@ fn assert_close(
     println!("  {kind} {shape:?}: worst |err| / Σ|a||w| = {worst:.2e}");
 }
 
-const SHAPES: [(usize, usize, usize); 12] = [
+const SHAPES: [(usize, usize, usize); 13] = [
     (1, 1, 1),
     (3, 17, 5),
     (17, 33, 31),
@@ -107,6 +107,9 @@ const SHAPES: [(usize, usize, usize); 12] = [
     (520, 96, 100),
     // Enough row pairs for the AMX kernel to prefetch ahead, across k blocks and column blocks.
     (130, 300, 700),
+    // The flow head's batch-1 rows, where the AVX-512 kernel prefetches the next slice of W: over
+    // four k blocks and two column blocks.
+    (15, 1024, 1000),
 ];
 
 fn ran(kinds: &[KernelKind]) -> String {

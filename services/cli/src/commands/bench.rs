@@ -161,60 +161,51 @@ fn slot_of(precision: Precision) -> usize {
     }
 }
 
+/// The precisions, in [`slot_of`] order.
+pub(crate) const PRECISIONS: [Precision; 2] = [Precision::F32, Precision::Bf16];
+
 /// Shortest time between two measurements of one precision's ceiling.
 const CEILING_EVERY: Duration = Duration::from_secs(1);
 
 /// The arithmetic ceiling of each precision on this CPU ([`arithmetic_ceiling`], on the bench's
 /// threads), measured again before every timed round; each keeps the highest of its
 /// measurements, the one taken at the fastest clock. Rows are the fastest of their rounds, so a
-/// row's share of its ceiling compares best with best. The loop is about 80 ms of one instruction
-/// on register operands, so it is skipped when the last one of its precision was less than
-/// [`CEILING_EVERY`] ago (the flow head alone takes 200 ms a round). The memory read rate is measured when no model
-/// is loaded ([`Ceilings::measure_memory`]), since its buffer would count in a peak RSS.
+/// row's share of its ceiling compares best with best. The loop is about 80 ms of one
+/// instruction on register operands, so it is skipped when the last one of its precision was
+/// less than [`CEILING_EVERY`] ago (the flow head alone takes 200 ms a round). The memory read
+/// rate is measured when no model is loaded ([`Ceilings::measure_memory`]), since its buffer
+/// would count in a peak RSS.
 #[derive(Default)]
 pub(crate) struct Ceilings {
-    f32: Option<Ceiling>,
-    bf16: Option<Ceiling>,
-    /// Measurements taken, per precision (f32, bf16), and of memory.
-    counts: [usize; 3],
+    /// The highest per precision, in [`slot_of`] order.
+    best: [Option<Ceiling>; 2],
+    /// Measurements taken, per precision.
+    counts: [usize; 2],
     /// When each precision's was last measured.
     last: [Option<Instant>; 2],
     memory: Option<Bandwidth>,
+    memory_count: usize,
     /// Why a precision (or memory, `None`) has no ceiling here, when it has none.
     missing: Vec<(Option<Precision>, String)>,
 }
 
 impl Ceilings {
-    fn slot(&mut self, precision: Precision) -> (&mut Option<Ceiling>, &mut usize) {
-        let i = slot_of(precision);
-        let best = match precision {
-            Precision::F32 => &mut self.f32,
-            Precision::Bf16 => &mut self.bf16,
-        };
-        (best, &mut self.counts[i])
-    }
-
     /// Measures `precision`'s ceiling now, unless it was measured less than [`CEILING_EVERY`]
     /// ago, and keeps it if it is the highest so far.
     pub(crate) fn measure(&mut self, precision: Precision) {
-        let last = &mut self.last[slot_of(precision)];
-        if last.is_some_and(|t| t.elapsed() < CEILING_EVERY) {
+        let i = slot_of(precision);
+        if self.last[i].is_some_and(|t| t.elapsed() < CEILING_EVERY) {
             return;
         }
-        *last = Some(Instant::now());
+        self.last[i] = Some(Instant::now());
         match arithmetic_ceiling(precision, threads()) {
             Ok(now) => {
-                let (best, count) = self.slot(precision);
-                *count += 1;
-                if best.is_none_or(|b| now.gflops > b.gflops) {
-                    *best = Some(now);
+                self.counts[i] += 1;
+                if self.best[i].is_none_or(|b| now.gflops > b.gflops) {
+                    self.best[i] = Some(now);
                 }
             }
-            Err(e) => {
-                if !self.missing.iter().any(|(p, _)| *p == Some(precision)) {
-                    self.missing.push((Some(precision), e.to_string()));
-                }
-            }
+            Err(e) => self.note_missing(Some(precision), e.to_string()),
         }
     }
 
@@ -223,12 +214,19 @@ impl Ceilings {
     pub(crate) fn measure_memory(&mut self) {
         match measure_read_bandwidth(2 * MIN_BANDWIDTH_BYTES, threads()) {
             Ok(now) => {
-                self.counts[2] += 1;
+                self.memory_count += 1;
                 if self.memory.is_none_or(|m| now.gb_per_s > m.gb_per_s) {
                     self.memory = Some(now);
                 }
             }
-            Err(e) => self.missing.push((None, e.to_string())),
+            Err(e) => self.note_missing(None, e.to_string()),
+        }
+    }
+
+    /// Keeps the first reason each ceiling could not be measured.
+    fn note_missing(&mut self, what: Option<Precision>, why: String) {
+        if !self.missing.iter().any(|(w, _)| *w == what) {
+            self.missing.push((what, why));
         }
     }
 
@@ -239,10 +237,7 @@ impl Ceilings {
 
     /// The highest ceiling of `precision` measured so far.
     pub(crate) fn of(&self, precision: Precision) -> Option<Ceiling> {
-        match precision {
-            Precision::F32 => self.f32,
-            Precision::Bf16 => self.bf16,
-        }
+        self.best[slot_of(precision)]
     }
 
     /// `gflops` as a percentage of `precision`'s ceiling, or `-` without one.
@@ -252,19 +247,19 @@ impl Ceilings {
         })
     }
 
-    /// One line per precision: its ceiling and how it was measured, or why there is none.
+    /// One line per precision and one for memory: the ceiling and how it was measured, or why
+    /// there is none.
     pub(crate) fn print(&self) {
-        for (precision, ceiling, count) in [
-            (Precision::F32, self.f32, self.counts[0]),
-            (Precision::Bf16, self.bf16, self.counts[1]),
-        ] {
-            if let Some(c) = ceiling {
+        for precision in PRECISIONS {
+            let i = slot_of(precision);
+            if let Some(c) = self.best[i] {
                 println!(
-                    "{precision} ceiling: {:.1} GFLOP/s, {} alone on {} threads at once ({:.1} each), the highest of {count} measurements in this run",
+                    "{precision} ceiling: {:.1} GFLOP/s, {} alone on {} threads at once ({:.1} each), the highest of {} measurements in this run",
                     c.gflops,
                     c.unit.instruction(),
                     c.threads,
-                    c.gflops_per_thread()
+                    c.gflops_per_thread(),
+                    self.counts[i]
                 );
             }
         }
@@ -274,7 +269,7 @@ impl Ceilings {
                 m.gb_per_s,
                 m.threads,
                 m.bytes >> 20,
-                self.counts[2]
+                self.memory_count
             );
         }
         for (what, why) in &self.missing {

@@ -25,7 +25,7 @@ use vla_runtime::{KernelKind, Precision};
 use super::torch::{self, TorchRun, TorchServer};
 use super::{
     check_weights, compute_label, digits3, mib, peak_rss_bytes, reset_peak_rss, threads, Args,
-    Ceilings, GemmBaseline, Work,
+    Ceilings, GemmBaseline, Work, PRECISIONS,
 };
 
 /// The stages, in pipeline order.
@@ -360,7 +360,7 @@ fn print_floors(
     };
     println!("Floors: per stage, the longer of its FLOPs at the ceiling (compute) and its weights read once per product at the memory rate (memory).");
     for &b in &args.batch {
-        for precision in [Precision::F32, Precision::Bf16] {
+        for precision in PRECISIONS {
             let (Some(ceiling), Some(first)) = (
                 ceilings.of(precision),
                 results
