@@ -46,8 +46,8 @@
 //! [`measure_ceiling`] times a kernel's dot-product instruction (or the f32 FMA) alone on register
 //! operands, on as many threads as asked: the rate no product can beat on this machine, measured
 //! now, so that a stage's rate can be read as a fraction of the CPU (`vla-mesh bench` prints it).
-//! [`measure_read_bandwidth`] times reads of a buffer much larger than the caches: the rate no
-//! product can stream its weights at.
+//! [`measure_read_bandwidth`] times reads of a buffer much larger than the caches: no product
+//! streams its weights from memory faster.
 //!
 //! # Numerics
 //!
