@@ -86,23 +86,10 @@ const MAX_THREADS: usize = 1024;
 pub fn measure_ceiling(unit: Unit, threads: usize) -> Result<Ceiling, KernelError> {
     check_threads(threads)?;
     let (run, flops_per_thread) = loops::for_unit(unit)?;
-    let mut seconds = f64::INFINITY;
-    for _ in 0..3 {
-        let start = Instant::now();
-        std::thread::scope(|scope| {
-            (0..threads).try_for_each(|_| {
-                std::thread::Builder::new()
-                    .name("vla-ceiling".into())
-                    .spawn_scoped(scope, run)
-                    .map(drop)
-            })
-        })
-        .map_err(|e| KernelError::NoCeiling {
-            unit: unit.to_string(),
-            reason: format!("could not start {threads} threads: {e}"),
-        })?;
-        seconds = seconds.min(start.elapsed().as_secs_f64());
-    }
+    let seconds = fastest_of_three(threads, |_| run()).map_err(|e| KernelError::NoCeiling {
+        unit: unit.to_string(),
+        reason: format!("could not start {threads} threads: {e}"),
+    })?;
     Ok(Ceiling {
         unit,
         threads,
@@ -158,27 +145,36 @@ pub fn measure_read_bandwidth(bytes: usize, threads: usize) -> Result<Bandwidth,
         .map_err(|e| refused(format!("could not allocate {bytes} bytes: {e}")))?;
     buffer.extend((0..words as u64).map(|i| i.wrapping_mul(0x9E37_79B9_7F4A_7C15)));
     let share = words.div_ceil(threads);
-    let mut seconds = f64::INFINITY;
-    for _ in 0..3 {
-        let start = Instant::now();
-        std::thread::scope(|scope| {
-            buffer.chunks(share).try_for_each(|chunk| {
-                std::thread::Builder::new()
-                    .name("vla-bandwidth".into())
-                    .spawn_scoped(scope, move || {
-                        std::hint::black_box(chunk.iter().fold(0u64, |a, &w| a.wrapping_add(w)))
-                    })
-                    .map(drop)
-            })
-        })
-        .map_err(|e| refused(format!("could not start {threads} threads: {e}")))?;
-        seconds = seconds.min(start.elapsed().as_secs_f64());
-    }
+    let seconds = fastest_of_three(threads, |i| {
+        let chunk = &buffer[(i * share).min(words)..((i + 1) * share).min(words)];
+        std::hint::black_box(chunk.iter().fold(0u64, |a, &w| a.wrapping_add(w)));
+    })
+    .map_err(|e| refused(format!("could not start {threads} threads: {e}")))?;
     Ok(Bandwidth {
         threads,
         bytes: words * 8,
         gb_per_s: (words * 8) as f64 / seconds.max(1e-9) / 1e9,
     })
+}
+
+/// Runs `job(i)` for `i` in `0..threads`, each on a thread of its own and all at once, three
+/// times; returns the shortest of the three wall times, in seconds.
+fn fastest_of_three(threads: usize, job: impl Fn(usize) + Sync) -> std::io::Result<f64> {
+    let job = &job;
+    let mut seconds = f64::INFINITY;
+    for _ in 0..3 {
+        let start = Instant::now();
+        std::thread::scope(|scope| {
+            (0..threads).try_for_each(|i| {
+                std::thread::Builder::new()
+                    .name("vla-ceiling".into())
+                    .spawn_scoped(scope, move || job(i))
+                    .map(drop)
+            })
+        })?;
+        seconds = seconds.min(start.elapsed().as_secs_f64());
+    }
+    Ok(seconds)
 }
 
 fn check_threads(threads: usize) -> Result<(), KernelError> {
