@@ -6,16 +6,18 @@
 //! For each weight shape `k×n` and row count `m`, times `matmul_bf16` with each kernel, `matmul_f32`
 //! (where AVX-512F is present) and
 //! `faer::linalg::matmul::matmul` on the same f32 data (W viewed transposed, as `nn.Linear` computes
-//! `a · Wᵀ`), in the same process and thread pool, and prints GFLOP/s (2·m·n·k per product) and the ratio
-//! to faer. Each entry is the best of several runs within a ~0.4 s budget. Combinations estimated to
+//! `a · Wᵀ`), in the same process and thread pool, and prints GFLOP/s (2·m·n·k per product), the ratio
+//! to faer and the share of the CPU: the rate over the kernel's instruction alone on register operands
+//! ([`measure_ceiling`]), measured again right after each entry, so that kernel variants compare across runs
+//! on a host whose clock moves. Each entry is the best of several runs within a ~0.4 s budget. Combinations estimated to
 //! need more than [`MAX_SECONDS_PER_RUN`] per product are skipped and say so.
 
 mod common;
 
 use std::time::Instant;
 use vla_kernels::{
-    available_kernels, detection_report, f32_kernel_available, matmul_bf16, matmul_f32, KernelKind,
-    PackedF32, PackedWeight,
+    available_kernels, detection_report, f32_kernel_available, matmul_bf16, matmul_f32,
+    measure_ceiling, KernelKind, PackedF32, PackedWeight, Unit,
 };
 
 /// The model's Linear shapes, as (k = in features, n = out features).
@@ -55,7 +57,22 @@ fn main() {
     for kind in &kinds {
         print!(" {:>22}", kind.as_str());
     }
-    println!("\n{:>12} {:>5} {:>10}", "", "", "GFLOP/s");
+    println!(
+        "\n{:>12} {:>5} {:>10}   GFLOP/s (× faer, share of the CPU's ceiling for that kernel)",
+        "", "", "GFLOP/s"
+    );
+    let threads = rayon::current_num_threads();
+    // The portable kernel has no bf16 instruction, hence no ceiling: its entries print no share.
+    let entry = |rate: f64, faer: Option<f64>, unit: Unit| {
+        let mut notes = Vec::new();
+        if let Some(f) = faer {
+            notes.push(format!("{:.2}x", rate / f));
+        }
+        if let Ok(c) = measure_ceiling(unit, threads) {
+            notes.push(format!("{:.0}%", 100.0 * rate / 1e9 / c.gflops));
+        }
+        format!("{:.1} ({})", rate / 1e9, notes.join(", "))
+    };
 
     // Rough throughputs used only to decide what to skip.
     let estimate = |kind: Option<KernelKind>| match kind {
@@ -120,8 +137,7 @@ fn main() {
                         / time(|| {
                             matmul_f32(&a, m, p, out, false).expect("f32 kernel");
                         });
-                    let ratio = faer_rate.map_or(String::new(), |f| format!(" ({:.2}x)", rate / f));
-                    print!(" {:>22}", format!("{:.1}{ratio}", rate / 1e9));
+                    print!(" {:>22}", entry(rate, faer_rate, Unit::F32Fma));
                 }
             }
             for (kind, p) in kinds.iter().zip(&packed) {
@@ -140,8 +156,7 @@ fn main() {
                     std::process::exit(1);
                 }
                 let rate = flops / secs;
-                let ratio = faer_rate.map_or(String::new(), |f| format!(" ({:.2}x)", rate / f));
-                print!(" {:>22}", format!("{:.1}{ratio}", rate / 1e9));
+                print!(" {:>22}", entry(rate, faer_rate, Unit::Bf16(*kind)));
             }
             println!();
         }
