@@ -12,6 +12,7 @@
 //! - [`weights`]: memory-mapped safetensors with vla_foundry's own key names; a view carries the
 //!   [`Precision`] its layers are loaded in.
 //! - [`precision`]: [`Precision`], the bf16 kernel choice ([`bf16_kernel`], [`kernel_report`]).
+//! - [`work`]: the FLOPs and weight bytes of a forward, counted from the config.
 //! - [`trace`]: optional capture of every intermediate under the golden fixtures' names.
 //!
 //! Weights are immutable after loading: every `forward` takes `&self`, and per-request state
@@ -28,12 +29,14 @@ pub mod precision;
 mod team;
 pub mod trace;
 pub mod weights;
+pub mod work;
 
 pub use error::RuntimeError;
 pub use precision::{
-    arithmetic_ceiling, available_kernels, bf16_kernel, f32_kernel, kernel_report, Ceiling,
-    KernelKind, Precision,
+    arithmetic_ceiling, available_kernels, bf16_kernel, compute_threads, f32_kernel, kernel_report,
+    Ceiling, KernelKind, Precision,
 };
+pub use work::Work;
 
 /// Result alias used throughout the runtime.
 pub type Result<T> = std::result::Result<T, RuntimeError>;

@@ -27,7 +27,7 @@ use std::fmt;
 use std::str::FromStr;
 use std::sync::OnceLock;
 
-pub use vla_kernels::{Ceiling, KernelKind};
+pub use vla_kernels::{Ceiling, KernelKind, Unit};
 
 /// What the f32 path's Linear products run on here: `"avx512f"` (the packed kernel of
 /// [`vla_kernels::matmul_f32`]) or `"faer"` on CPUs without AVX-512F.
@@ -132,10 +132,16 @@ pub fn arithmetic_ceiling(
     threads: usize,
 ) -> std::result::Result<Ceiling, vla_kernels::KernelError> {
     let unit = match precision {
-        Precision::F32 => vla_kernels::Unit::F32Fma,
-        Precision::Bf16 => vla_kernels::Unit::Bf16(vla_kernels::best_kernel()),
+        Precision::F32 => Unit::F32Fma,
+        Precision::Bf16 => Unit::Bf16(vla_kernels::best_kernel()),
     };
     vla_kernels::measure_ceiling(unit, threads)
+}
+
+/// The threads the runtime's products are split over (the rayon pool's), which is what
+/// [`arithmetic_ceiling`] should be measured on to bound them.
+pub fn compute_threads() -> usize {
+    rayon::current_num_threads()
 }
 
 /// Every kernel this machine can run, best first (always ends with the portable one).

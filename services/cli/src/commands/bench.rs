@@ -42,7 +42,7 @@ use anyhow::{bail, Context, Result};
 use faer::{Accum, Mat, Par};
 use vla_kernels::{measure_read_bandwidth, Bandwidth, MIN_BANDWIDTH_BYTES};
 use vla_runtime::layers::Linear;
-use vla_runtime::{arithmetic_ceiling, Ceiling, KernelKind, Precision};
+use vla_runtime::{arithmetic_ceiling, Ceiling, KernelKind, Precision, Work};
 
 /// Arguments of `vla-mesh bench`.
 #[derive(clap::Args)]
@@ -107,49 +107,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
             "{} holds neither config.yaml (Foundry-VLA) nor config.json (VAT)",
             args.model.display()
         )
-    }
-}
-
-/// Products of one stage: `(m, k, n, how many times)`, plus FLOPs outside products.
-#[derive(Default, Clone)]
-pub(crate) struct Work {
-    gemms: Vec<(usize, usize, usize, usize)>,
-    other_flops: f64,
-}
-
-impl Work {
-    pub(crate) fn gemm(&mut self, m: usize, k: usize, n: usize, times: usize) {
-        if m > 0 && k > 0 && n > 0 && times > 0 {
-            self.gemms.push((m, k, n, times));
-        }
-    }
-
-    pub(crate) fn attention(&mut self, flops: f64) {
-        self.other_flops += flops;
-    }
-
-    pub(crate) fn gemm_flops(&self) -> f64 {
-        self.gemms
-            .iter()
-            .map(|&(m, k, n, t)| 2.0 * (m * k * n * t) as f64)
-            .sum()
-    }
-
-    pub(crate) fn flops(&self) -> f64 {
-        self.gemm_flops() + self.other_flops
-    }
-
-    /// Bytes of weights the products read, each weight once per product: the least memory
-    /// traffic of the stage (activations and caches aside).
-    pub(crate) fn weight_bytes(&self, precision: Precision) -> f64 {
-        let per_weight = match precision {
-            Precision::F32 => 4.0,
-            Precision::Bf16 => 2.0,
-        };
-        self.gemms
-            .iter()
-            .map(|&(_, k, n, t)| per_weight * (k * n * t) as f64)
-            .sum()
     }
 }
 
@@ -300,7 +257,7 @@ impl GemmBaseline {
     /// GFLOP/s of the stage's products on faer f32 (`kernel` None) or the bf16 Linear.
     pub(crate) fn rate(&mut self, work: &Work, kernel: Option<KernelKind>) -> Result<f64> {
         let mut secs = 0.0;
-        for &(m, k, n, times) in &work.gemms {
+        for &(m, k, n, times) in work.gemms() {
             let key = (m, k, n, kernel);
             let one = match self.seconds.get(&key) {
                 Some(s) => *s,

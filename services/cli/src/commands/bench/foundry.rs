@@ -20,75 +20,16 @@ use vla_runtime::models::foundry_vla::{
 };
 use vla_runtime::noise::gaussian_noise;
 use vla_runtime::weights::WeightFile;
-use vla_runtime::{KernelKind, Precision};
+use vla_runtime::{KernelKind, Precision, Work};
 
 use super::torch::{self, TorchRun, TorchServer};
 use super::{
     check_weights, compute_label, digits3, mib, peak_rss_bytes, reset_peak_rss, threads, Args,
-    Ceilings, GemmBaseline, Work, PRECISIONS,
+    Ceilings, GemmBaseline, PRECISIONS,
 };
 
 /// The stages, in pipeline order.
 pub(crate) const STAGES: [&str; 3] = ["vision", "llm", "flow"];
-
-pub(crate) fn vision_work(cfg: &FoundryVlaConfig, images: usize) -> Work {
-    let v = &cfg.vit;
-    let (p, d) = (v.patches(), v.dim);
-    let rows = images * p;
-    let mut w = Work::default();
-    w.gemm(rows, 3 * v.patch * v.patch, d, 1);
-    w.gemm(rows, d, 3 * d, v.layers);
-    w.gemm(rows, d, d, v.layers);
-    w.gemm(rows, d, v.mlp_dim, v.layers);
-    w.gemm(rows, v.mlp_dim, d, v.layers);
-    w.gemm(
-        images * v.tokens_per_image(),
-        d * v.shuffle * v.shuffle,
-        cfg.llm.dim,
-        1,
-    );
-    w.attention(4.0 * (images * p * p * d * v.layers) as f64);
-    w
-}
-
-pub(crate) fn llm_work(cfg: &FoundryVlaConfig, batch: usize, seq: usize) -> Work {
-    let t = &cfg.llm;
-    let (d, f, l) = (t.dim, t.ffn_dim, t.layers);
-    let rows = batch * seq;
-    let mut w = Work::default();
-    w.gemm(rows, d, 3 * d, l);
-    w.gemm(rows, d, d, l - 1);
-    w.gemm(rows, d, 2 * f, l - 1);
-    w.gemm(rows, f, d, l - 1);
-    // The last layer computes only the action-token row.
-    w.gemm(batch, d, d, 1);
-    w.gemm(batch, d, 2 * f, 1);
-    w.gemm(batch, f, d, 1);
-    w.attention(4.0 * (batch * seq * seq * d * (l - 1) + batch * seq * d) as f64);
-    w
-}
-
-pub(crate) fn flow_work(cfg: &FoundryVlaConfig, batch: usize, steps: usize) -> Work {
-    let t = &cfg.head;
-    let (d, f, l) = (t.dim, t.ffn_dim, t.layers);
-    let (seq, horizon) = (cfg.head_seq_len(), cfg.horizon());
-    let rows = batch * seq;
-    let mut w = Work::default();
-    w.gemm(batch * cfg.cond_tokens(), cfg.cond_dim(), d, steps);
-    w.gemm(batch * horizon, cfg.action_dim, d, steps);
-    w.gemm(rows, d, 3 * d, l * steps);
-    w.gemm(rows, d, d, (l - 1) * steps);
-    w.gemm(rows, d, 2 * f, (l - 1) * steps);
-    w.gemm(rows, f, d, (l - 1) * steps);
-    w.gemm(batch * horizon, d, d, steps);
-    w.gemm(batch * horizon, d, 2 * f, steps);
-    w.gemm(batch * horizon, f, d, steps);
-    w.gemm(batch * horizon, d, cfg.action_dim, steps);
-    w.attention(
-        4.0 * (batch * seq * seq * d * (l - 1) * steps + batch * horizon * seq * d * steps) as f64,
-    );
-    w
-}
 
 /// The FLOPs of `stage` at batch `b`.
 pub(crate) fn stage_work(
@@ -99,9 +40,9 @@ pub(crate) fn stage_work(
     steps: usize,
 ) -> Work {
     match stage {
-        "vision" => vision_work(cfg, b * cfg.images_per_sample),
-        "llm" => llm_work(cfg, b, seq),
-        _ => flow_work(cfg, b, steps),
+        "vision" => cfg.vision_work(b * cfg.images_per_sample),
+        "llm" => cfg.llm_work(&vec![seq; b]),
+        _ => cfg.flow_work(b, steps),
     }
 }
 
@@ -334,8 +275,7 @@ fn replan_work(args: &Args, cfg: &FoundryVlaConfig, seq: usize, r: &Measured) ->
     for (i, s) in STAGES.iter().enumerate() {
         if r.stages[i].is_some() {
             let w = stage_work(cfg, s, r.batch, seq, args.flow_steps);
-            all.gemms.extend(w.gemms);
-            all.other_flops += w.other_flops;
+            all.add(&w);
         }
     }
     all

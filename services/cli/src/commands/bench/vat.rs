@@ -13,47 +13,12 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use vla_runtime::models::vat::{LoadOptions, VatConfig, VatInput, VatModel};
 use vla_runtime::noise::gaussian_noise;
-use vla_runtime::Precision;
+use vla_runtime::{Precision, Work};
 
 use super::{
     best_of, check_weights, compute_label, mib, peak_rss_bytes, reset_peak_rss, rss_bytes, threads,
-    Args, Ceilings, GemmBaseline, Work,
+    Args, Ceilings, GemmBaseline,
 };
-
-/// The products and attention FLOPs of one forward at batch `b`.
-pub(crate) fn vat_work(cfg: &VatConfig, b: usize, film_unfolded: bool) -> Work {
-    let (d, h, layers) = (cfg.dim, cfg.mlp_hidden, cfg.depth_run);
-    let (p, nv, na) = (
-        cfg.patches(),
-        b * cfg.visual_tokens(),
-        b * cfg.action_tokens(),
-    );
-    let mut w = Work::default();
-    w.gemm(nv, 3 * cfg.patch * cfg.patch, d, 1);
-    // Vision stream.
-    w.gemm(nv, d, 3 * d, layers);
-    w.gemm(nv, d, d, layers);
-    w.gemm(nv, d, h, layers);
-    w.gemm(nv, h, d, layers);
-    // Action stream: its queries, the keys/values over the visual tokens, its MLP.
-    w.gemm(na, d, d, layers);
-    w.gemm(nv, d, 2 * d, layers);
-    w.gemm(na, d, d, layers);
-    w.gemm(na, d, h, layers);
-    w.gemm(na, h, d, layers);
-    if film_unfolded {
-        w.gemm(b, d, cfg.film_hidden, layers);
-        w.gemm(b, cfg.film_hidden, 2 * d, layers);
-    }
-    let rows = b * cfg.chunk;
-    w.gemm(rows, cfg.head_in(), cfg.head_hidden, 1);
-    w.gemm(rows, cfg.head_hidden, cfg.head_hidden, cfg.head_resblocks);
-    w.gemm(rows, cfg.head_hidden, cfg.head_out, 1);
-    let vis_attn = 4.0 * (b * cfg.cameras * p * p * d) as f64;
-    let act_attn = 4.0 * (na * cfg.visual_tokens() * d) as f64;
-    w.attention((vis_attn + act_attn) * layers as f64);
-    w
-}
 
 struct Row {
     label: String,
@@ -164,7 +129,7 @@ pub(crate) fn run(args: &Args) -> Result<ExitCode> {
                     batch: b,
                     film,
                     secs,
-                    work: vat_work(&cfg, b, film == "unfolded"),
+                    work: cfg.work(b, film == "unfolded"),
                 });
             }
         }

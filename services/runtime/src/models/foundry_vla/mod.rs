@@ -24,6 +24,7 @@ pub mod llm;
 pub mod sharded;
 pub mod transformer;
 pub mod vision;
+pub mod work;
 
 use std::path::Path;
 

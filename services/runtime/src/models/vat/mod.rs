@@ -37,6 +37,7 @@ pub mod head;
 pub mod init;
 pub mod stats;
 pub mod tasks;
+pub mod work;
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
