@@ -502,6 +502,23 @@ def fleet():
     )
 
 
+def flop_rate(sel, by):
+    """FLOP/s of the workers while computing: the arithmetic of the items they answered over the
+    time their batches took, summed over the replicas matched by `sel`, per `by` labels."""
+    group = f" by ({', '.join(by)})" if by else ""
+    return (
+        f"sum{group} (rate(vla_worker_flop_total{{{sel}}}[{RI}]))"
+        f" / sum{group} (rate(vla_worker_batch_compute_seconds_sum{{{sel}}}[{RI}]))"
+    )
+
+
+def cpu_share(sel, by):
+    """`flop_rate` over the CPU's arithmetic ceiling for the stage's precision, which each worker
+    measures at start (the replicas' mean): what `vla-mesh bench` prints as "of CPU"."""
+    group = f" by ({', '.join(by)})" if by else ""
+    return f"({flop_rate(sel, by)}) / avg{group} (vla_worker_flop_per_second_ceiling{{{sel}}})"
+
+
 def stage_row(lay, stage, title):
     s = f'model=~"$model",stage="{stage}"'
     lay.row(title)
@@ -632,6 +649,23 @@ def stage_row(lay, stage, title):
         5,
         8,
     )
+    lay.add(
+        timeseries(
+            f"{stage}: arithmetic while computing",
+            "FLOP/s of the workers while they compute (the model's arithmetic for the items "
+            "answered, over their batches' compute time), against the ceiling each worker "
+            "measured at start: its precision's instruction alone on its compute threads. Far "
+            "below the ceiling at small batches means the stage waits on memory (its weights "
+            "stream once per batch): batching more raises it.",
+            "flops",
+            [
+                (flop_rate(s, []), "while computing"),
+                (f"avg(vla_worker_flop_per_second_ceiling{{{s}}})", "ceiling"),
+            ],
+        ),
+        24,
+        6,
+    )
 
 
 def stages():
@@ -689,6 +723,19 @@ def stages():
         6,
         8,
     )
+    lay.add(
+        timeseries(
+            "Share of the CPU while computing, by stage",
+            "Each stage's arithmetic rate while its workers compute, over the CPU's ceiling for "
+            "its precision (measured by each worker at start), as `vla-mesh bench` prints it. "
+            "Compute-bound stages at large batches sit near 0.8; one far lower is waiting on "
+            "memory or on something besides its products.",
+            "percentunit",
+            [(cpu_share(sm, ["stage"]), "{{stage}}")],
+        ),
+        24,
+        7,
+    )
     for stage, title in STAGES:
         stage_row(lay, stage, title)
     return dashboard(
@@ -696,7 +743,8 @@ def stages():
         "vla-mesh · stages",
         "Per-stage view in request-flow order (vision → llm → flow, then VAT's fused stage): "
         "queue vs compute time, batch size, queue depth and in-flight batches, replicas, "
-        "rejections, retries and the workers' own compute.",
+        "rejections, retries, the workers' own compute and their arithmetic against the CPU's "
+        "ceiling.",
         [datasource_var(), MODEL_VAR, STAGE_VAR],
         lay.panels,
     )

@@ -43,6 +43,7 @@ use common::{free_port, Proc};
 use promql::repo;
 use vla_mesh_protocol::messages::tensor_names as names;
 use vla_mesh_protocol::WireTensor;
+use vla_worker::metrics::FLOP_CEILING;
 
 /// What `$__rate_interval` becomes: Grafana's is at least 4 scrape intervals (1 s here).
 const RATE_INTERVAL: &str = "15s";
@@ -437,6 +438,10 @@ fn every_shipped_promql_expression_returns_data_from_a_real_prometheus_scraping_
         vars.push((name.to_owned(), promql::all_value(&values)));
     }
 
+    // The workers (f32) export their arithmetic ceiling only where the CPU has the instruction
+    // it is measured on; elsewhere the panels that read it are empty, and must still parse.
+    let ceiling_here = vla_runtime::arithmetic_ceiling(vla_runtime::Precision::F32, 1).is_ok();
+    let needs_ceiling = |expr: &str| expr.contains(FLOP_CEILING);
     // Everything to evaluate, with where it came from.
     let mut pending: Vec<(String, String, Want)> = Vec::new();
     let mut dashboard_targets = 0;
@@ -448,11 +453,12 @@ fn every_shipped_promql_expression_returns_data_from_a_real_prometheus_scraping_
                 "{}: `{title}` keeps a variable: {expr}",
                 board.name()
             );
-            pending.push((
-                format!("{} · {title} · {refid}", board.name()),
-                expr,
-                Want::Data,
-            ));
+            let want = if ceiling_here || !needs_ceiling(&expr) {
+                Want::Data
+            } else {
+                Want::Success
+            };
+            pending.push((format!("{} · {title} · {refid}", board.name()), expr, want));
             dashboard_targets += 1;
         }
     }
@@ -557,7 +563,10 @@ fn every_shipped_promql_expression_returns_data_from_a_real_prometheus_scraping_
         take(&rule.metrics_query);
         take(&rule.name_matches.replace(['^', '$'], ""));
     }
-    let missing: Vec<&String> = used.iter().filter(|n| !exported.contains(*n)).collect();
+    let missing: Vec<&String> = used
+        .iter()
+        .filter(|n| !exported.contains(*n) && (ceiling_here || n.as_str() != FLOP_CEILING))
+        .collect();
     assert!(
         missing.is_empty(),
         "metric names used in dashboards/deploy but not exported: {missing:?}"

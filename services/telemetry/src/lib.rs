@@ -35,7 +35,8 @@ pub use prometheus;
 pub use server::{Exporter, MetricsServer, Readiness};
 
 use prometheus::{
-    HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts, Registry,
+    CounterVec, GaugeVec, HistogramOpts, HistogramVec, IntCounterVec, IntGauge, IntGaugeVec, Opts,
+    Registry,
 };
 
 /// Everything that can go wrong in telemetry.
@@ -130,6 +131,31 @@ pub fn counter_vec(
         name,
         IntCounterVec::new(Opts::new(name, help), labels),
     )
+}
+
+/// Registers a counter family `name` with `labels` whose values are not whole numbers, or grow
+/// past what a `u64` holds in a process's life (floating-point operations).
+pub fn float_counter_vec(
+    registry: &Registry,
+    name: &str,
+    help: &str,
+    labels: &[&str],
+) -> Result<CounterVec, TelemetryError> {
+    registered(
+        registry,
+        name,
+        CounterVec::new(Opts::new(name, help), labels),
+    )
+}
+
+/// Registers a gauge family `name` with `labels` whose values are not whole numbers.
+pub fn float_gauge_vec(
+    registry: &Registry,
+    name: &str,
+    help: &str,
+    labels: &[&str],
+) -> Result<GaugeVec, TelemetryError> {
+    registered(registry, name, GaugeVec::new(Opts::new(name, help), labels))
 }
 
 /// Registers a gauge family `name` with `labels`.

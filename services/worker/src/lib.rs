@@ -79,6 +79,11 @@
 //! bf16 Linear products with f32 accumulation on the GEMM kernel `vla_runtime::precision` picks
 //! for this CPU. The choice is logged at start, announced in
 //! `WorkerInfo.kernel`, and exported as `vla_worker_kernel_info{stage, precision, kernel} 1`.
+//!
+//! At start the worker also measures the precision's arithmetic ceiling on its compute threads
+//! (about 75 ms, before it is discoverable) and exports it, beside the FLOPs of every item it
+//! answers ([`stages::Stage::item_flop`]): a dashboard divides one by the other for the share of
+//! the CPU each stage gets, the number `vla-mesh bench` prints as "of CPU".
 #![deny(missing_docs)]
 
 mod batch;

@@ -13,11 +13,15 @@
 
 use std::sync::Arc;
 
-use prometheus::{Histogram, IntCounter, IntGauge, IntGaugeVec, Registry};
+use prometheus::{Counter, GaugeVec, Histogram, IntCounter, IntGauge, IntGaugeVec, Registry};
 use tokio::sync::watch;
 use vla_mesh_protocol::ErrorCode;
 use vla_runtime::precision::{KernelKind, Precision};
-use vla_telemetry::{counter_vec, gauge, gauge_vec, histogram_vec, Readiness, TIME_BUCKETS};
+use vla_runtime::Ceiling;
+use vla_telemetry::{
+    counter_vec, float_counter_vec, float_gauge_vec, gauge, gauge_vec, histogram_vec, Readiness,
+    TIME_BUCKETS,
+};
 
 use crate::{WorkerConfig, WorkerError};
 
@@ -35,6 +39,16 @@ pub const ITEM_ERRORS_TOTAL: &str = "vla_worker_item_errors_total";
 pub const INFLIGHT_BATCHES: &str = "vla_worker_inflight_batches";
 /// `vla_worker_kernel_info{stage, precision, kernel}` = 1: the arithmetic the stage runs in.
 pub const KERNEL_INFO: &str = "vla_worker_kernel_info";
+/// `vla_worker_flop_total{model, stage}`: floating-point operations of the items answered with a
+/// result, counted from the model config ([`vla_runtime::Work`]; a multiply-add is two). Its rate
+/// over the rate of [`BATCH_COMPUTE_SECONDS`]'s sum is the stage's arithmetic rate while it
+/// computes.
+pub const FLOP_TOTAL: &str = "vla_worker_flop_total";
+/// `vla_worker_flop_per_second_ceiling{model, stage, instruction}`: the arithmetic ceiling of
+/// the stage's precision on this CPU, measured once at start on the compute threads
+/// ([`vla_runtime::arithmetic_ceiling`]); absent where there is none (no AVX-512). The
+/// arithmetic rate over it is the share of the CPU a stage gets, as `vla-mesh bench` prints.
+pub const FLOP_CEILING: &str = "vla_worker_flop_per_second_ceiling";
 /// `vla_worker_ready`: 1 once the model is loaded and the worker discoverable.
 pub const READY: &str = "vla_worker_ready";
 
@@ -66,6 +80,7 @@ pub struct WorkerMetrics {
 #[derive(Debug)]
 struct Inner {
     registry: Registry,
+    model: String,
     stage: &'static str,
     compute: Histogram,
     /// `ok`, then one per [`ErrorCode::ALL`].
@@ -74,6 +89,8 @@ struct Inner {
     /// One per [`ErrorCode::ALL`].
     item_errors: Vec<IntCounter>,
     inflight: IntGauge,
+    flop: Counter,
+    flop_ceiling: GaugeVec,
     kernel_info: IntGaugeVec,
     ready: IntGauge,
     ready_tx: watch::Sender<bool>,
@@ -128,6 +145,20 @@ impl WorkerMetrics {
             &["model", "stage"],
         )
         .map_err(register_err)?;
+        let flop = float_counter_vec(
+            registry,
+            FLOP_TOTAL,
+            "Floating-point operations of the items answered with a result (a multiply-add is two).",
+            &["model", "stage"],
+        )
+        .map_err(register_err)?;
+        let flop_ceiling = float_gauge_vec(
+            registry,
+            FLOP_CEILING,
+            "FLOP/s of the precision's instruction alone on the compute threads, measured at start.",
+            &["model", "stage", "instruction"],
+        )
+        .map_err(register_err)?;
         let kernel_info = gauge_vec(
             registry,
             KERNEL_INFO,
@@ -141,6 +172,7 @@ impl WorkerMetrics {
         Ok(WorkerMetrics {
             inner: Arc::new(Inner {
                 registry: registry.clone(),
+                model: model.to_owned(),
                 stage: config.stage.as_str(),
                 compute: compute.with_label_values(&l),
                 batches: outcomes
@@ -152,6 +184,8 @@ impl WorkerMetrics {
                     .map(|c| item_errors.with_label_values(&[model, stage, c.as_str()]))
                     .collect(),
                 inflight: inflight.with_label_values(&l),
+                flop: flop.with_label_values(&l),
+                flop_ceiling,
                 kernel_info,
                 ready,
                 ready_tx: watch::Sender::new(false),
@@ -180,12 +214,20 @@ impl WorkerMetrics {
         let _ = rx.wait_for(|r| *r == ready).await;
     }
 
-    /// The stage is loaded in `precision` with GEMM kernel `kernel` and is being served.
-    pub(crate) fn serving(&self, precision: Precision, kernel: &str) {
-        self.inner
+    /// The stage is loaded in `precision` with GEMM kernel `kernel`, its precision's ceiling here
+    /// is `ceiling` (if the CPU has one), and it is being served.
+    pub(crate) fn serving(&self, precision: Precision, kernel: &str, ceiling: Option<&Ceiling>) {
+        let inner = &self.inner;
+        inner
             .kernel_info
-            .with_label_values(&[self.inner.stage, precision.as_str(), kernel])
+            .with_label_values(&[inner.stage, precision.as_str(), kernel])
             .set(1);
+        if let Some(c) = ceiling {
+            inner
+                .flop_ceiling
+                .with_label_values(&[&inner.model, inner.stage, c.unit.instruction()])
+                .set(c.gflops * 1e9);
+        }
         self.set_ready(true);
     }
 
@@ -210,6 +252,13 @@ impl WorkerMetrics {
     pub(crate) fn batch_refused(&self, code: ErrorCode) {
         if let Some(c) = self.inner.batches.get(1 + code_index(code)) {
             c.inc();
+        }
+    }
+
+    /// Items of a batch were answered with results whose arithmetic was `flop` operations.
+    pub(crate) fn computed_flop(&self, flop: f64) {
+        if flop > 0.0 {
+            self.inner.flop.inc_by(flop);
         }
     }
 
@@ -275,8 +324,23 @@ mod tests {
         let config = WorkerConfig::new(Stage::Flow, "/m/tiny");
         let m = WorkerMetrics::register(&registry, &config).unwrap();
         assert!(!m.is_ready() && !m.readiness().is_ready());
-        m.serving(Precision::F32, f32_kernel_label());
+        let ceiling = Ceiling {
+            unit: vla_runtime::precision::Unit::F32Fma,
+            threads: 2,
+            gflops: 250.0,
+        };
+        m.serving(Precision::F32, f32_kernel_label(), Some(&ceiling));
         assert!(m.readiness().is_ready());
+        let measured = m
+            .inner
+            .flop_ceiling
+            .with_label_values(&["tiny", "flow", "VFMADD231PS"])
+            .get();
+        assert_eq!(measured, 250e9);
+        m.computed_flop(1.5e12);
+        m.computed_flop(0.0);
+        m.computed_flop(2.5e12);
+        assert_eq!(m.inner.flop.get(), 4e12);
         {
             let _g = m.computing();
             assert_eq!(m.inner.inflight.get(), 1);

@@ -10,7 +10,8 @@
 //!
 //! Each answer is counted once in the worker's metrics: an undecodable frame as a batch refused
 //! `invalid_request`; otherwise the batch's compute time, its outcome (`ok`, or the code of a
-//! batch-level failure) and, for a processed batch, its items and per-item error codes.
+//! batch-level failure) and, for a processed batch, its items, per-item error codes and the
+//! arithmetic of the items answered with a result ([`Stage::item_flop`]).
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::time::{Duration, Instant};
@@ -209,7 +210,11 @@ fn run_batch<S: Stage>(
                     })
                     .collect()
             });
-        for (at, result) in valid_at.into_iter().zip(computed) {
+        let mut flop = 0.0;
+        for ((at, input), result) in valid_at.into_iter().zip(&valid).zip(computed) {
+            if result.is_ok() {
+                flop += ctx.stage.item_flop(input);
+            }
             // Every compute error here is one item's (a failed batch is recomputed item by item),
             // but compute_isolated numbers items among the valid ones: name the batch slot.
             let result = result.map_err(|err| match err {
@@ -224,6 +229,7 @@ fn run_batch<S: Stage>(
                 *slot = Some(result.map_err(|err| err.to_body()));
             }
         }
+        ctx.metrics.computed_flop(flop);
     }
     outcomes
         .into_iter()

@@ -120,14 +120,22 @@ pub(crate) async fn start<S: Stage>(
     let info_reply_key = key_expr(&info_key)?;
 
     let load_config = config.clone();
-    let (stage, fingerprint) = tokio::task::spawn_blocking(move || {
+    let (stage, fingerprint, ceiling) = tokio::task::spawn_blocking(move || {
         let stage = S::load(&load_config)?;
         let path = S::weights_file(&load_config);
         let fingerprint = weights_fingerprint(&path).unwrap_or_else(|err| {
             tracing::warn!(path = %path.display(), error = %err, "no weights fingerprint");
             "unknown".to_owned()
         });
-        Ok::<_, WorkerError>((stage, fingerprint))
+        // About 75 ms of every compute thread, once, so that a dashboard can show the share
+        // of the CPU the stage gets; measured before the queryable exists, so nothing waits.
+        let threads = vla_runtime::compute_threads();
+        let ceiling = vla_runtime::arithmetic_ceiling(stage.precision(), threads)
+            .inspect_err(|err| {
+                tracing::info!(stage = %S::KIND, error = %err, "no arithmetic ceiling to export");
+            })
+            .ok();
+        Ok::<_, WorkerError>((stage, fingerprint, ceiling))
     })
     .await
     .map_err(|err| WorkerError::Internal(format!("loading the {} stage died: {err}", S::KIND)))??;
@@ -139,6 +147,8 @@ pub(crate) async fn start<S: Stage>(
         %precision,
         kernel,
         detection = %vla_runtime::precision::kernel_report(),
+        ceiling_gflops = ceiling.map(|c| c.gflops),
+        threads = ceiling.map(|c| c.threads),
         "compute kernel"
     );
     tracing::info!(
@@ -238,7 +248,7 @@ pub(crate) async fn start<S: Stage>(
         closed,
     };
     let task = tokio::spawn(loop_.run(queue, declared, stop_rx));
-    metrics.serving(precision, kernel);
+    metrics.serving(precision, kernel, ceiling.as_ref());
     Ok(WorkerHandle {
         token,
         metrics,

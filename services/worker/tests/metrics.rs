@@ -6,16 +6,18 @@
 mod common;
 
 use std::net::SocketAddr;
+use std::path::Path;
 use std::time::Duration;
 
 use common::*;
 use vla_mesh_protocol::messages::tensor_names::IMAGES;
 use vla_mesh_protocol::{decode, BatchItem, Limits, Stage, WireTensor, WorkerInfo};
 use vla_runtime::models::foundry_vla::SampleInputs;
-use vla_runtime::precision::{bf16_kernel, Precision};
+use vla_runtime::precision::{arithmetic_ceiling, bf16_kernel, Precision};
+use vla_runtime::weights::WeightFile;
 use vla_telemetry::scrape::{get, Scraped};
 use vla_telemetry::{Exporter, MetricsServer};
-use vla_worker::metrics::kernel_label;
+use vla_worker::metrics::{kernel_label, FLOP_CEILING, FLOP_TOTAL};
 use vla_worker::WorkerMetrics;
 
 const HTTP: Duration = Duration::from_secs(10);
@@ -60,6 +62,44 @@ async fn listen(config: &vla_worker::WorkerConfig) -> (WorkerMetrics, MetricsSer
     .await
     .expect("metrics listener");
     (metrics, server)
+}
+
+/// The FLOPs of the vision stage on `images` images, counted from the checkpoint's own tensor
+/// shapes rather than the config: every ViT Linear and the patch convolution on each patch, the
+/// projector on each shuffled token, and attention's scores and weighted sums per head.
+fn vision_flop_from_checkpoint(dir: &Path, images: usize) -> f64 {
+    let file = WeightFile::open(&dir.join("model.safetensors")).unwrap();
+    let w = file.weights().unwrap();
+    let vit = "vision_language_backbone._model.vit.";
+    let shape = |name: &str| w.shape(name).unwrap();
+    let pos = shape(&format!("{vit}patch_embedding.position_embedding"));
+    let (patches, dim) = (pos[1], pos[2]);
+    let rows = (images * patches) as f64;
+    let conv: usize = shape(&format!("{vit}patch_embedding.conv.weight"))
+        .iter()
+        .product();
+    let mut flop = 2.0 * rows * conv as f64;
+    let mut layers = 0;
+    for key in w.keys() {
+        let Some(rest) = key.strip_prefix(&format!("{vit}blocks.")) else {
+            continue;
+        };
+        if rest.ends_with("attn.qkv_proj.weight") {
+            layers += 1;
+        }
+        if rest.ends_with("_proj.weight")
+            || rest.ends_with(".fc1.weight")
+            || rest.ends_with(".fc2.weight")
+        {
+            flop += 2.0 * rows * shape(&key).iter().product::<usize>() as f64;
+        }
+    }
+    let proj = shape("vision_language_backbone._model.projection.proj.weight");
+    // Pixel shuffle stacks proj[1] / dim patches into one token.
+    let tokens = rows * dim as f64 / proj[1] as f64;
+    flop += 2.0 * tokens * (proj[0] * proj[1]) as f64;
+    assert!(layers > 0, "no ViT blocks under {vit}");
+    flop + 4.0 * (images * patches * patches * dim * layers) as f64
 }
 
 fn at(stage: &str) -> [(&str, &str); 2] {
@@ -153,6 +193,31 @@ async fn batches_items_kernel_and_readiness_are_exported_exactly() {
         s.value("vla_worker_inflight_batches", &at("vision")),
         Some(0.0)
     );
+    // The three items answered with tokens count; the misshapen one and the bad frame do not.
+    let flop = s
+        .value(FLOP_TOTAL, &at("vision"))
+        .expect("the FLOP counter");
+    let want = 3.0 * vision_flop_from_checkpoint(&dir, sample.image_count);
+    assert!(
+        (flop - want).abs() <= 1e-9 * want,
+        "{FLOP_TOTAL} {flop}, the checkpoint's shapes give {want}"
+    );
+    // The ceiling of the f32 products, where this CPU has the instruction it is measured on.
+    let ceiling = s.value(
+        FLOP_CEILING,
+        &[
+            ("model", "tiny"),
+            ("stage", "vision"),
+            ("instruction", "VFMADD231PS"),
+        ],
+    );
+    match arithmetic_ceiling(Precision::F32, 1) {
+        Ok(_) => assert!(
+            ceiling.is_some_and(|c| c.is_finite() && c > 1e9),
+            "{FLOP_CEILING}: {ceiling:?}"
+        ),
+        Err(_) => assert_eq!(s.matching(FLOP_CEILING, &[]).count(), 0),
+    }
     assert_eq!(
         s.value(
             "vla_worker_kernel_info",

@@ -144,6 +144,10 @@ impl Stage for Flow {
         })
     }
 
+    fn item_flop(&self, _: &FlowInput) -> f64 {
+        self.cfg.flow_work(1, self.steps).flops()
+    }
+
     fn compute(&self, inputs: &[FlowInput]) -> Result<Vec<Vec<WireTensor>>, WorkerError> {
         let requests: Vec<RuntimeFlowInput> = inputs
             .iter()

@@ -121,6 +121,11 @@ impl Stage for Llm {
         })
     }
 
+    fn item_flop(&self, input: &LlmInput) -> f64 {
+        // The runtime appends the action token.
+        self.cfg.llm_work(&[input.input_ids.len() + 1]).flops()
+    }
+
     fn compute(&self, inputs: &[LlmInput]) -> Result<Vec<Vec<WireTensor>>, WorkerError> {
         let prompts: Vec<PromptInput> = inputs
             .iter()

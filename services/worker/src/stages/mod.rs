@@ -72,6 +72,11 @@ pub trait Stage: Sized + Send + Sync + 'static {
     /// be taken, or [`ItemTensors::finish`] reports the first leftover.
     fn validate(&self, item: &BatchItem, tensors: ItemTensors) -> Result<Self::Input, WorkerError>;
 
+    /// The floating-point operations of computing one validated input, counted from the config
+    /// ([`vla_runtime::Work`]); a batch's are the sum of its items' (its rows are packed without
+    /// padding). Exported as `vla_worker_flop_total`.
+    fn item_flop(&self, input: &Self::Input) -> f64;
+
     /// Computes every input at once; returns one list of output tensors (unprefixed names) per
     /// input, in order.
     fn compute(&self, inputs: &[Self::Input]) -> Result<Vec<Vec<WireTensor>>, WorkerError>;
@@ -375,6 +380,10 @@ mod tests {
             t.finish::<Self>()?;
             expect_shape(item, &x, &[1])?;
             Ok(finite_f32(item, &x)?[0])
+        }
+
+        fn item_flop(&self, _: &f32) -> f64 {
+            1.0
         }
 
         fn compute(&self, inputs: &[f32]) -> Result<Vec<Vec<WireTensor>>, WorkerError> {

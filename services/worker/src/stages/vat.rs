@@ -138,6 +138,13 @@ impl Stage for Vat {
         })
     }
 
+    fn item_flop(&self, _: &VatItem) -> f64 {
+        self.model
+            .config()
+            .work(1, !self.model.film_folded())
+            .flops()
+    }
+
     fn compute(&self, inputs: &[VatItem]) -> Result<Vec<Vec<WireTensor>>, WorkerError> {
         let c = self.model.config();
         let batch: Vec<VatInput> = inputs

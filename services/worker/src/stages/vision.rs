@@ -101,6 +101,10 @@ impl Stage for Vision {
         })
     }
 
+    fn item_flop(&self, input: &VisionInput) -> f64 {
+        self.cfg.vision_work(input.count).flops()
+    }
+
     fn compute(&self, inputs: &[VisionInput]) -> Result<Vec<Vec<WireTensor>>, WorkerError> {
         let batches: Vec<ImageBatch> = inputs
             .iter()
