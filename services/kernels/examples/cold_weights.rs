@@ -9,12 +9,17 @@
 //! times per round, once over 24 distinct layers (614 MB or 2.5 GB of bf16 weights, as a pass
 //! reads them) and once over one layer repeated (26 MB or 103 MB), on the best kernel, in the
 //! same process. Prints each loop's time per round, its rate, and the ratio of the two: the
-//! share of a pass's product time that is the weight stream.
+//! share of a pass's product time that is the weight stream. Then the rate the distinct layers'
+//! weights streamed at, against a plain read of as many bytes ([`measure_read_bandwidth`]) on as
+//! many threads: whether the packed order costs the stream anything.
 
 mod common;
 
 use std::time::Instant;
-use vla_kernels::{best_kernel, detection_report, matmul_bf16, PackedWeight};
+use vla_kernels::{
+    best_kernel, detection_report, matmul_bf16, measure_read_bandwidth, PackedWeight,
+    MIN_BANDWIDTH_BYTES,
+};
 
 /// One layer's Linear shapes, as (k = in features, n = out features).
 type Layer = [(usize, usize); 4];
@@ -110,6 +115,21 @@ fn main() {
         "weights from memory: {:.2}x the time of cache-resident ones",
         cold / warm
     );
+    // The packed layout reads each 256-deep slice of W as four strips a row of W apart; this
+    // says whether that order streams slower than a plain read of as many bytes, this run.
+    let stream_bytes = weight_mb * 1e6 * LAYERS as f64;
+    let plain = (stream_bytes as usize).max(MIN_BANDWIDTH_BYTES);
+    match measure_read_bandwidth(plain, threads) {
+        Ok(b) => println!(
+            "weight stream of the distinct layers: {:.1} GB/s; a plain read of {:.0} MB on {threads} \
+             thread(s): {:.1} GB/s ({:.2}x)",
+            stream_bytes / cold / 1e9,
+            b.bytes as f64 / 1e6,
+            b.gb_per_s,
+            stream_bytes / cold / 1e9 / b.gb_per_s
+        ),
+        Err(e) => println!("no plain read to compare with: {e}"),
+    }
 }
 
 fn parse_args() -> Result<(usize, usize, Layer), String> {

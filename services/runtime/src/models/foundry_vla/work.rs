@@ -91,18 +91,29 @@ mod tests {
     fn near(got: f64, want: f64, what: &str) {
         // Biases, norms and the ViT's position table are parameters but no product's weight.
         let off = (got - want).abs() / want;
-        assert!(off < 0.005, "{what}: products read {got} weights, the spec counts {want}");
+        assert!(
+            off < 0.005,
+            "{what}: products read {got} weights, the spec counts {want}"
+        );
     }
 
     #[test]
     fn one_request_reads_each_weight_of_its_stage_once_as_the_spec_counts_them() {
         let cfg = full_size();
         // shared/spec/foundry-vla.md §4, "Parameter totals": the ViT and the projector.
-        near(weights(&cfg.vision_work(1)), 85_704_960.0 + 6_291_456.0, "vision");
+        near(
+            weights(&cfg.vision_work(1)),
+            85_704_960.0 + 6_291_456.0,
+            "vision",
+        );
         // §1.1: 1.233 B LLM parameters beside its embeddings (§4 counts them with the head).
         near(weights(&cfg.llm_work(&[560])), 1.233e9, "llm");
         // §4: the head and condition_encode; time_encoding is a table lookup.
-        near(weights(&cfg.flow_work(1, 1)), 308_381_696.0 + 8_389_632.0, "flow");
+        near(
+            weights(&cfg.flow_work(1, 1)),
+            308_381_696.0 + 8_389_632.0,
+            "flow",
+        );
     }
 
     #[test]
@@ -113,7 +124,10 @@ mod tests {
         let (a, b) = (cfg.llm_work(&[300]), cfg.llm_work(&[560]));
         let both = flops(cfg.llm_work(&[300, 560]));
         assert!((both - a.flops() - b.flops()).abs() < 1e-9 * both);
-        assert_eq!(flops(cfg.flow_work(16, 8)), 16.0 * flops(cfg.flow_work(1, 8)));
+        assert_eq!(
+            flops(cfg.flow_work(16, 8)),
+            16.0 * flops(cfg.flow_work(1, 8))
+        );
         assert_eq!(flops(cfg.flow_work(1, 8)), 8.0 * flops(cfg.flow_work(1, 1)));
     }
 }
