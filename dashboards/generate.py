@@ -654,7 +654,8 @@ def stage_row(lay, stage, title):
             f"{stage}: arithmetic while computing",
             "FLOP/s of the workers while they compute (the model's arithmetic for the items "
             "answered, over their batches' compute time), against the ceiling each worker "
-            "measured at start: its precision's instruction alone on its compute threads. Far "
+            "measured (at start and when idle, the highest reading): its precision's instruction "
+            "alone on its compute threads. Far "
             "below the ceiling at small batches means the stage waits on memory (its weights "
             "stream once per batch): batching more raises it.",
             "flops",
@@ -727,7 +728,8 @@ def stages():
         timeseries(
             "Share of the CPU while computing, by stage",
             "Each stage's arithmetic rate while its workers compute, over the CPU's ceiling for "
-            "its precision (measured by each worker at start), as `vla-mesh bench` prints it. "
+            "its precision (measured by each worker at start and when idle), as `vla-mesh bench` "
+            "prints it. "
             "Compute-bound stages at large batches sit near 0.8; one far lower is waiting on "
             "memory or on something besides its products.",
             "percentunit",

@@ -83,7 +83,10 @@
 //! At start the worker also measures the precision's arithmetic ceiling on its compute threads
 //! (about 75 ms, before it is discoverable) and exports it, beside the FLOPs of every item it
 //! answers ([`stages::Stage::item_flop`]): a dashboard divides one by the other for the share of
-//! the CPU each stage gets, the number `vla-mesh bench` prints as "of CPU".
+//! the CPU each stage gets, the number `vla-mesh bench` prints as "of CPU". A reading taken while
+//! the host was busy is low, so the worker measures again every
+//! [`WorkerConfig::ceiling_recheck`] at a moment it has nothing queued or computing, holding its
+//! compute slots meanwhile (a batch arriving then waits those 75 ms), and exports the highest.
 #![deny(missing_docs)]
 
 mod batch;
@@ -94,6 +97,7 @@ mod worker;
 
 use std::future::Future;
 use std::path::{Path, PathBuf};
+use std::time::Duration;
 
 #[cfg(doc)]
 use vla_mesh_protocol::{keys, ItemResult};
@@ -115,6 +119,8 @@ pub const DEFAULT_MAX_BATCH: usize = 16;
 pub const DEFAULT_QUEUE_DEPTH: usize = DEFAULT_MAX_BATCH;
 /// Default flow-matching sampler steps (flow stage).
 pub const DEFAULT_FLOW_STEPS: usize = 8;
+/// Default interval between an idle worker's measurements of its arithmetic ceiling.
+pub const DEFAULT_CEILING_RECHECK: Duration = Duration::from_secs(60);
 
 /// Everything one worker needs; build with [`WorkerConfig::new`] and override fields.
 #[derive(Debug, Clone, PartialEq)]
@@ -145,6 +151,11 @@ pub struct WorkerConfig {
     pub limits: Limits,
     /// The arithmetic the stage computes in (default f32, the golden fixtures' chain).
     pub precision: Precision,
+    /// How often the worker measures its arithmetic ceiling again, when it has nothing queued or
+    /// computing (default [`DEFAULT_CEILING_RECHECK`]). The exported ceiling is the highest
+    /// reading: one taken while the host was busy (other workers loading beside this one at
+    /// start) reads low, and a share of the CPU over it reads above 100%.
+    pub ceiling_recheck: Duration,
 }
 
 impl WorkerConfig {
@@ -164,6 +175,7 @@ impl WorkerConfig {
             flow_steps: DEFAULT_FLOW_STEPS,
             limits: Limits::default(),
             precision: Precision::F32,
+            ceiling_recheck: DEFAULT_CEILING_RECHECK,
         }
     }
 
@@ -199,6 +211,12 @@ impl WorkerConfig {
         positive("max_batch", self.max_batch)?;
         if self.stage == Stage::Flow {
             positive("flow_steps", self.flow_steps)?;
+        }
+        if self.ceiling_recheck.is_zero() {
+            return Err(WorkerError::InvalidConfig {
+                field: "ceiling_recheck",
+                message: "must be longer than zero".into(),
+            });
         }
         self.token()?;
         Ok(())
@@ -511,13 +529,21 @@ mod tests {
 
     #[test]
     fn zero_settings_and_bad_ids_are_rejected_before_start() {
-        for field in ["capacity", "queue_depth", "max_batch", "flow_steps"] {
+        let fields = [
+            "capacity",
+            "queue_depth",
+            "max_batch",
+            "flow_steps",
+            "ceiling_recheck",
+        ];
+        for field in fields {
             let mut config = WorkerConfig::new(Stage::Flow, "m");
             match field {
                 "capacity" => config.capacity = 0,
                 "queue_depth" => config.queue_depth = 0,
                 "max_batch" => config.max_batch = 0,
-                _ => config.flow_steps = 0,
+                "flow_steps" => config.flow_steps = 0,
+                _ => config.ceiling_recheck = Duration::ZERO,
             }
             match config.validate() {
                 Err(WorkerError::InvalidConfig { field: got, .. }) => assert_eq!(got, field),

@@ -45,10 +45,14 @@ pub const KERNEL_INFO: &str = "vla_worker_kernel_info";
 /// computes.
 pub const FLOP_TOTAL: &str = "vla_worker_flop_total";
 /// `vla_worker_flop_per_second_ceiling{model, stage, instruction}`: the arithmetic ceiling of
-/// the stage's precision on this CPU, measured once at start on the compute threads
-/// ([`vla_runtime::arithmetic_ceiling`]); absent where there is none (no AVX-512). The
-/// arithmetic rate over it is the share of the CPU a stage gets, as `vla-mesh bench` prints.
+/// the stage's precision on this CPU, measured on the compute threads
+/// ([`vla_runtime::arithmetic_ceiling`]) at start and again when idle, the highest reading;
+/// absent where there is none (no AVX-512). The arithmetic rate over it is the share of the CPU
+/// a stage gets, as `vla-mesh bench` prints.
 pub const FLOP_CEILING: &str = "vla_worker_flop_per_second_ceiling";
+/// `vla_worker_ceiling_measurements_total{model, stage}`: measurements of the ceiling taken (at
+/// start, then when idle every [`WorkerConfig::ceiling_recheck`]).
+pub const CEILING_MEASUREMENTS_TOTAL: &str = "vla_worker_ceiling_measurements_total";
 /// `vla_worker_ready`: 1 once the model is loaded and the worker discoverable.
 pub const READY: &str = "vla_worker_ready";
 
@@ -91,6 +95,7 @@ struct Inner {
     inflight: IntGauge,
     flop: Counter,
     flop_ceiling: GaugeVec,
+    ceiling_measurements: IntCounter,
     kernel_info: IntGaugeVec,
     ready: IntGauge,
     ready_tx: watch::Sender<bool>,
@@ -155,8 +160,16 @@ impl WorkerMetrics {
         let flop_ceiling = float_gauge_vec(
             registry,
             FLOP_CEILING,
-            "FLOP/s of the precision's instruction alone on the compute threads, measured at start.",
+            "FLOP/s of the precision's instruction alone on the compute threads, the highest \
+             measurement (at start, then when idle).",
             &["model", "stage", "instruction"],
+        )
+        .map_err(register_err)?;
+        let ceiling_measurements = counter_vec(
+            registry,
+            CEILING_MEASUREMENTS_TOTAL,
+            "Measurements of the arithmetic ceiling taken (at start, then when idle).",
+            &["model", "stage"],
         )
         .map_err(register_err)?;
         let kernel_info = gauge_vec(
@@ -186,6 +199,7 @@ impl WorkerMetrics {
                 inflight: inflight.with_label_values(&l),
                 flop: flop.with_label_values(&l),
                 flop_ceiling,
+                ceiling_measurements: ceiling_measurements.with_label_values(&l),
                 kernel_info,
                 ready,
                 ready_tx: watch::Sender::new(false),
@@ -223,12 +237,25 @@ impl WorkerMetrics {
             .with_label_values(&[inner.stage, precision.as_str(), kernel])
             .set(1);
         if let Some(c) = ceiling {
-            inner
-                .flop_ceiling
-                .with_label_values(&[&inner.model, inner.stage, c.unit.instruction()])
-                .set(c.gflops * 1e9);
+            self.ceiling_measured(c);
         }
         self.set_ready(true);
+    }
+
+    /// A measurement of the arithmetic ceiling: the gauge keeps the highest so far, since a
+    /// measurement that shares the cores with other work only ever reads low.
+    pub(crate) fn ceiling_measured(&self, ceiling: &Ceiling) {
+        let inner = &self.inner;
+        let gauge = inner.flop_ceiling.with_label_values(&[
+            &inner.model,
+            inner.stage,
+            ceiling.unit.instruction(),
+        ]);
+        let rate = ceiling.gflops * 1e9;
+        if rate > gauge.get() {
+            gauge.set(rate);
+        }
+        inner.ceiling_measurements.inc();
     }
 
     /// Shutdown began: not ready any more.
@@ -337,6 +364,25 @@ mod tests {
             .with_label_values(&["tiny", "flow", "VFMADD231PS"])
             .get();
         assert_eq!(measured, 250e9);
+        // A later, lower reading (a busy host) leaves the highest; a higher one replaces it.
+        let busy = Ceiling {
+            gflops: 120.0,
+            ..ceiling
+        };
+        m.ceiling_measured(&busy);
+        let gauge = || {
+            m.inner
+                .flop_ceiling
+                .with_label_values(&["tiny", "flow", "VFMADD231PS"])
+                .get()
+        };
+        assert_eq!(gauge(), 250e9);
+        m.ceiling_measured(&Ceiling {
+            gflops: 300.0,
+            ..ceiling
+        });
+        assert_eq!(gauge(), 300e9);
+        assert_eq!(m.inner.ceiling_measurements.get(), 3);
         m.computed_flop(1.5e12);
         m.computed_flop(0.0);
         m.computed_flop(2.5e12);

@@ -5,7 +5,9 @@
 //! pre-encoded `WorkerInfo` frame) and the liveliness token, so that anyone who sees the token can
 //! query at once. The serving loop takes a compute slot (there are `capacity`), then a queued
 //! query, and computes it on a blocking thread with `process::answer`, which also sends the reply:
-//! the `Query` is held until then, so each gets exactly one answer.
+//! the `Query` is held until then, so each gets exactly one answer. Every
+//! `ceiling_recheck`, a loop that finds the worker idle measures the arithmetic ceiling again
+//! while it holds every slot.
 //!
 //! Stopping (a [`WorkerHandle::stop`], the end of [`WorkerHandle::serve_until`]'s future, or
 //! dropping the handle) closes the queue, so queries still queued and any that arrive from then
@@ -22,10 +24,13 @@
 use std::future::Future;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::Arc;
+use std::time::Duration;
 
 use tokio::sync::{mpsc, watch, Semaphore};
 use tokio::task::JoinHandle;
+use tokio::time::MissedTickBehavior;
 use vla_mesh_protocol::{encode, keys, WorkerInfo, WorkerToken};
+use vla_runtime::precision::Precision;
 use zenoh::key_expr::KeyExpr;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::{Query, Queryable};
@@ -246,6 +251,8 @@ pub(crate) async fn start<S: Stage>(
         reply_key,
         capacity: config.capacity,
         closed,
+        precision,
+        ceiling_recheck: config.ceiling_recheck,
     };
     let task = tokio::spawn(loop_.run(queue, declared, stop_rx));
     metrics.serving(precision, kernel, ceiling.as_ref());
@@ -268,11 +275,20 @@ fn answer_info(query: &Query, key: &KeyExpr<'static>, frame: &[u8]) {
     }
 }
 
+/// What the serving loop does next while it holds a compute slot.
+enum Next {
+    Batch(Pending),
+    Recheck,
+    Stop,
+}
+
 struct ServeLoop<S> {
     ctx: Arc<BatchContext<S>>,
     reply_key: KeyExpr<'static>,
     capacity: u32,
     closed: Vec<u8>,
+    precision: Precision,
+    ceiling_recheck: Duration,
 }
 
 impl<S: Stage> ServeLoop<S> {
@@ -283,6 +299,12 @@ impl<S: Stage> ServeLoop<S> {
         mut stop: watch::Receiver<bool>,
     ) -> Result<(), WorkerError> {
         let slots = Arc::new(Semaphore::new(self.capacity as usize));
+        // Workers started together would measure together and read each other's load: a
+        // random phase keeps their measurements apart.
+        let phase = 0.5 + rand::random::<f64>();
+        let first = tokio::time::Instant::now() + self.ceiling_recheck.mul_f64(phase);
+        let mut recheck = tokio::time::interval_at(first, self.ceiling_recheck);
+        recheck.set_missed_tick_behavior(MissedTickBehavior::Delay);
         loop {
             // A dropped handle (Err) stops the worker like an explicit stop.
             let slot = tokio::select! {
@@ -291,12 +313,20 @@ impl<S: Stage> ServeLoop<S> {
                 slot = slots.clone().acquire_owned() => slot,
             };
             let Ok(slot) = slot else { break };
-            let pending = tokio::select! {
+            let next = tokio::select! {
                 biased;
-                _ = stop.wait_for(|stopped| *stopped) => break,
-                pending = queue.recv() => pending,
+                _ = stop.wait_for(|stopped| *stopped) => Next::Stop,
+                pending = queue.recv() => pending.map_or(Next::Stop, Next::Batch),
+                _ = recheck.tick() => Next::Recheck,
             };
-            let Some(pending) = pending else { break };
+            let pending = match next {
+                Next::Batch(pending) => pending,
+                Next::Recheck => {
+                    self.recheck_ceiling(&slots, &queue).await;
+                    continue;
+                }
+                Next::Stop => break,
+            };
             let ctx = Arc::clone(&self.ctx);
             let key = self.reply_key.clone();
             tokio::spawn(async move {
@@ -327,6 +357,32 @@ impl<S: Stage> ServeLoop<S> {
             });
         }
         self.shut_down(queue, declared, &slots).await
+    }
+
+    /// Measures the arithmetic ceiling again if the worker is idle: this loop holds one compute
+    /// slot, so holding all the others too means no batch is computing, and none starts until the
+    /// measurement is done (one arriving meanwhile waits in the queue).
+    async fn recheck_ceiling(&self, slots: &Semaphore, queue: &mpsc::Receiver<Pending>) {
+        let Ok(others) = slots.try_acquire_many(self.capacity - 1) else {
+            return;
+        };
+        if !queue.is_empty() {
+            return;
+        }
+        let precision = self.precision;
+        let measured = tokio::task::spawn_blocking(move || {
+            vla_runtime::arithmetic_ceiling(precision, vla_runtime::compute_threads())
+        })
+        .await;
+        drop(others);
+        match measured {
+            Ok(Ok(ceiling)) => {
+                tracing::debug!(gflops = ceiling.gflops, "arithmetic ceiling measured again");
+                self.ctx.metrics.ceiling_measured(&ceiling);
+            }
+            Ok(Err(err)) => tracing::debug!(error = %err, "no arithmetic ceiling"),
+            Err(err) => tracing::warn!(error = %err, "the ceiling measurement died"),
+        }
     }
 
     async fn shut_down(

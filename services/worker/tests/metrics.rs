@@ -17,7 +17,7 @@ use vla_runtime::precision::{arithmetic_ceiling, bf16_kernel, Precision};
 use vla_runtime::weights::WeightFile;
 use vla_telemetry::scrape::{get, Scraped};
 use vla_telemetry::{Exporter, MetricsServer};
-use vla_worker::metrics::{kernel_label, FLOP_CEILING, FLOP_TOTAL};
+use vla_worker::metrics::{kernel_label, CEILING_MEASUREMENTS_TOTAL, FLOP_CEILING, FLOP_TOTAL};
 use vla_worker::WorkerMetrics;
 
 const HTTP: Duration = Duration::from_secs(10);
@@ -304,6 +304,60 @@ async fn a_bf16_worker_exports_and_announces_the_kernel_it_computes_with() {
     let (info, _) = decode::<WorkerInfo>(&bytes, &Limits::default()).unwrap();
     assert_eq!(info.kernel, kernel);
 
+    worker.stop().await.expect("clean stop");
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_idle_worker_measures_its_ceiling_again_and_keeps_serving() {
+    let Some(dir) = golden_dir("tiny_add_causal") else {
+        return;
+    };
+    let sample =
+        SampleInputs::read_batch(&dir.join("inputs.safetensors"), None).unwrap()[0].clone();
+    let (server_session, client) = session_pair().await;
+    let mut config = config("metrics-recheck", Stage::Vision, &dir);
+    config.model_id = "tiny".into();
+    config.ceiling_recheck = Duration::from_millis(150);
+    let (metrics, server) = listen(&config).await;
+    let worker = spawn_worker_with(&server_session, &client, config, Some(metrics.clone())).await;
+    within("the worker is ready", metrics.wait_for_readiness(true)).await;
+    let measurements = |s: &Scraped| {
+        s.value(CEILING_MEASUREMENTS_TOTAL, &at("vision"))
+            .expect("the measurement counter")
+    };
+    let has_ceiling = arithmetic_ceiling(Precision::F32, 1).is_ok();
+    let at_start = measurements(&scrape(&server).await);
+    assert_eq!(at_start, if has_ceiling { 1.0 } else { 0.0 });
+
+    // Idle: a measurement every 150 ms, each about 75 ms.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let idle = measurements(&scrape(&server).await);
+    if has_ceiling {
+        assert!(idle >= 3.0, "{idle} measurements after 1.2 s idle");
+    } else {
+        assert_eq!(idle, 0.0);
+    }
+
+    // Batches sent while it keeps measuring are all answered, with tokens.
+    for id in 1..=4 {
+        let item = (BatchItem::new(id, "r"), vec![images(&sample)]);
+        let (reply, _) = query(
+            &client,
+            &stage_key(&worker),
+            request(id, "tiny", Stage::Vision, vec![item]),
+        )
+        .await
+        .reply();
+        assert!(reply.items[0].error.is_none(), "{reply:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let s = scrape(&server).await;
+    assert_eq!(s.value("vla_worker_items_total", &at("vision")), Some(4.0));
+    assert_eq!(
+        s.value("vla_worker_inflight_batches", &at("vision")),
+        Some(0.0)
+    );
     worker.stop().await.expect("clean stop");
     server.shutdown().await;
 }
