@@ -138,8 +138,8 @@ pub fn arithmetic_ceiling(
     vla_kernels::measure_ceiling(unit, threads)
 }
 
-/// The threads the runtime's products are split over (the rayon pool's), which is what
-/// [`arithmetic_ceiling`] should be measured on to bound them.
+/// The threads the runtime's products are split over (the default rayon pool's, sized by
+/// `RAYON_NUM_THREADS`), which is what [`arithmetic_ceiling`] should be measured on to bound them.
 pub fn compute_threads() -> usize {
     rayon::current_num_threads()
 }

@@ -359,10 +359,10 @@ pub(crate) fn mib(bytes: u64) -> f64 {
     bytes as f64 / (1u64 << 20) as f64
 }
 
-/// Threads of the default rayon pool, which the runtime's products use (`RAYON_NUM_THREADS`
-/// sets it; the PyTorch baseline is given the same number).
+/// The threads the runtime's products use (`RAYON_NUM_THREADS` sets them; the PyTorch baseline
+/// is given the same number).
 pub(crate) fn threads() -> usize {
-    rayon::current_num_threads()
+    vla_runtime::compute_threads()
 }
 
 /// The compute label of a loaded model: `f32 on avx512f` (or `f32 on faer`) or `bf16 on amx`.
