@@ -54,10 +54,16 @@ pub struct Proc {
 impl Proc {
     /// Starts `vla-mesh ARGS`.
     pub fn start(name: &str, args: &[String], logs: &Path) -> Proc {
+        Proc::start_with_env(name, args, &[], logs)
+    }
+
+    /// [`Proc::start`] with `env` added to the inherited environment.
+    pub fn start_with_env(name: &str, args: &[String], env: &[(&str, &Path)], logs: &Path) -> Proc {
         let log = logs.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).unwrap();
         let child = Command::new(BIN)
             .args(args)
+            .envs(env.iter().copied())
             .env("RUST_LOG", "info,zenoh=warn")
             .stdout(file.try_clone().unwrap())
             .stderr(file)

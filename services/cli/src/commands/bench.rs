@@ -94,11 +94,12 @@ pub struct Args {
 }
 
 /// Runs the benchmark for the folder's family and prints the tables.
-pub fn run(args: Args) -> Result<ExitCode> {
+pub fn run(mut args: Args) -> Result<ExitCode> {
     if args.batch.is_empty() || args.batch.contains(&0) {
         bail!("--batch needs sizes of at least 1, got {:?}", args.batch);
     }
     if args.model.join("config.yaml").is_file() {
+        args.model = super::convert::servable_model_dir(&args.model)?;
         foundry::run(&args)
     } else if args.model.join("config.json").is_file() {
         vat::run(&args)

@@ -22,7 +22,7 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use vla_checkpoint::published::{
-    ConvertPhase, PrepareOptions, PreparedWeights, PublishedFolder, MODEL_FILES,
+    ConvertPhase, PrepareOptions, PreparedWeights, PublishedFolder, WeightsOrigin, MODEL_FILES,
 };
 use vla_checkpoint::{
     read_checkpoint_with_options, write_safetensors_with_progress, ReadOptions, StateDict,
@@ -150,6 +150,32 @@ pub fn convert_model_dir(dir: &Path, force: bool) -> Result<PreparedWeights> {
         );
     }
     Ok(prepared)
+}
+
+/// The folder to load a Foundry-VLA model from, for every command that loads one (`serve`,
+/// `up`, `infer`, `bench`). A folder with its own `model.safetensors` is returned as it is; a
+/// published one (config files and `checkpoints/`, as vla_foundry writes it) has its checkpoint
+/// converted on first use, as `convert --model` would, and later calls find it up to date. The
+/// answer is the folder itself, or its cache folder when it is read-only. Three workers
+/// starting on one folder convert it once (the conversion holds a file lock). Folders of other
+/// families come back unchanged: a VAT folder is converted by `convert --model`, which needs a
+/// config the authors' folder lacks.
+pub fn servable_model_dir(dir: &Path) -> Result<PathBuf> {
+    if !dir.join("config.yaml").is_file() {
+        return Ok(dir.to_path_buf());
+    }
+    let prepared = convert_model_dir(dir, false)?;
+    let (weights, source) = (prepared.weights.display(), prepared.source.as_deref());
+    match (prepared.origin, source) {
+        (WeightsOrigin::Converted, Some(checkpoint)) => tracing::info!(
+            %weights, checkpoint = %checkpoint.display(), "converted the published checkpoint"
+        ),
+        (WeightsOrigin::UpToDate, Some(checkpoint)) => tracing::info!(
+            %weights, checkpoint = %checkpoint.display(), "the published checkpoint was converted before"
+        ),
+        _ => {}
+    }
+    Ok(prepared.model_dir)
 }
 
 /// Converts one `.pt` file, with progress bars for the read and the write.

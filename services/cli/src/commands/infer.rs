@@ -13,7 +13,8 @@ use vla_runtime::weights::{write_safetensors, NamedTensor, StoreAs};
 /// Arguments of `vla-mesh infer`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model folder (config.yaml, vlm_config_model.yaml, model.safetensors).
+    /// Model folder (config.yaml, vlm_config_model.yaml, and model.safetensors or a published
+    /// checkpoint, converted on first use).
     #[arg(long)]
     model: PathBuf,
     /// Inputs: input_ids, pixel_values, proprioception, actions, past_mask and optionally noise.
@@ -35,8 +36,8 @@ pub struct Args {
 
 /// Runs the forward pass.
 pub fn run(args: Args) -> Result<ExitCode> {
-    let model = FoundryVla::load(&args.model)
-        .with_context(|| format!("loading {}", args.model.display()))?;
+    let dir = super::convert::servable_model_dir(&args.model)?;
+    let model = FoundryVla::load(&dir).with_context(|| format!("loading {}", dir.display()))?;
     let samples = SampleInputs::read_batch(&args.inputs, args.seed)
         .with_context(|| format!("reading {}", args.inputs.display()))?;
     let mut trace = Trace::new();

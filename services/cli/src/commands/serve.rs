@@ -4,7 +4,9 @@
 //! SIGINT or SIGTERM; the router serves robots for every `--model` it is given. Any number of
 //! each may run, on any machines that reach each other through Zenoh. Foundry-VLA runs as the
 //! three stages vision → llm → flow; VAT runs whole in the one `vat` stage, and the same router
-//! serves both families side by side (the family is read from each `--model` folder).
+//! serves both families side by side (the family is read from each `--model` folder). A worker
+//! given a published Foundry-VLA folder (`checkpoints/`, no `model.safetensors`) converts its
+//! checkpoint on first use ([`super::convert::servable_model_dir`]).
 //!
 //! `--metrics-listen HOST:PORT` on any of them serves that process's metrics, `/healthz` and
 //! `/readyz` over HTTP (notes/metrics-contract.md); a worker's listener starts before its weights
@@ -49,8 +51,9 @@ enum Serve {
 /// Flags of a stage worker.
 #[derive(clap::Args)]
 pub struct WorkerArgs {
-    /// Model folder: Foundry-VLA (config.yaml, vlm_config_model.yaml, model.safetensors) or VAT
-    /// (config.json, model.safetensors, dataset_statistics.json, optional eval_config.yaml).
+    /// Model folder: Foundry-VLA (config.yaml, vlm_config_model.yaml, and model.safetensors or
+    /// the published checkpoints/, converted on first use) or VAT (config.json,
+    /// model.safetensors, dataset_statistics.json, optional eval_config.yaml).
     #[arg(long)]
     pub model: PathBuf,
     /// Model id in key expressions (default: the folder's name).
@@ -234,13 +237,20 @@ async fn serve_router(args: RouterArgs) -> Result<()> {
 }
 
 async fn serve_worker(stage: Stage, args: WorkerArgs) -> Result<()> {
-    let config = args.config(stage);
+    let mut config = args.config(stage);
     let registry = vla_telemetry::registry();
     let worker_metrics = WorkerMetrics::register(&registry, &config)?;
     let exporter = Exporter::new()
         .with_registry(registry)
         .with_readiness(worker_metrics.readiness());
     let metrics = args.metrics.serve(exporter).await?;
+    // After the metrics listener, so that /readyz answers 503 through a first-use conversion;
+    // the model id stays the one named on the command line, not the cache folder's.
+    let dir = config.model_dir.clone();
+    config.model_dir =
+        tokio::task::spawn_blocking(move || super::convert::servable_model_dir(&dir))
+            .await
+            .context("preparing the model folder died")??;
     let session = args.mesh.open(Role::Member).await?;
     let served = vla_worker::run_with_metrics(session, config, worker_metrics, shutdown_signal());
     let result = served.await;

@@ -32,7 +32,8 @@ use crate::mesh_args::{MeshArgs, MetricsArgs, Role};
 /// Arguments of `vla-mesh up`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Model folder to serve (default: the built-in tiny model).
+    /// Model folder to serve, with its weights or a published checkpoint converted on first use
+    /// (default: the built-in tiny model).
     #[arg(long)]
     model: Option<PathBuf>,
     /// Also run this many simulated robots, then exit with the fleet's status.
@@ -197,13 +198,17 @@ impl EmbeddedMesh {
 
 /// Runs the embedded mesh.
 pub fn run(args: Args) -> Result<ExitCode> {
-    let dir = match &args.model {
-        Some(dir) => dir.clone(),
-        None => embedded_model()?,
+    // The id is the named folder's, also when its weights were converted into a cache folder.
+    let (dir, model) = match &args.model {
+        Some(dir) => (super::convert::servable_model_dir(dir)?, folder_id(dir)),
+        None => {
+            let dir = embedded_model()?;
+            let id = folder_id(&dir);
+            (dir, id)
+        }
     };
     let cfg =
         FoundryVlaConfig::from_dir(&dir).with_context(|| format!("reading {}", dir.display()))?;
-    let model = folder_id(&dir);
     super::serve::runtime()?.block_on(async move {
         let settings = MeshSettings {
             max_batch: args.max_batch,
