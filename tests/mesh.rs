@@ -214,10 +214,11 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
         "every request gets exactly one reply"
     );
     assert!(after > 0, "nothing succeeded after the kill");
-    // Retries on the survivor absorb the failure; a rare deadline or unavailable is allowed.
+    // A batch in flight on the dead replica is retried on the survivor, well inside the 4 s
+    // deadline: the death costs no robot an error.
     assert!(
-        errors.len() <= 12,
-        "too many failures after one replica died: {errors:?}"
+        errors.is_empty(),
+        "requests failed after one replica died: {errors:?}"
     );
     assert!(mesh.router.alive(), "the router exited");
 
