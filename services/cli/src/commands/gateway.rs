@@ -5,8 +5,8 @@
 //! vlm_config_model.yaml, checkpoints/) plus a processor folder (tokenizer.json, the chat
 //! template, preprocessor_config.json, processor_config.json), checks them against each other,
 //! and answers act requests on `vla/<fleet>/act/<model>` by sending model requests to the
-//! router serving the same model id. It never opens the weights; `--convert-weights` prepares
-//! them (convert-on-first-use) for the workers started on the same folder. With
+//! router serving the same model id. It never opens the weights: the stage workers started on
+//! the same folder convert its checkpoint on first use. With
 //! `--openpi-listen` and `--openpi-keymap` the same policy is also served to openpi clients
 //! over WebSocket (`vla_gateway::openpi`).
 
@@ -50,10 +50,6 @@ pub struct Args {
     /// Most act requests handled at once; more are answered overloaded.
     #[arg(long, default_value_t = 64)]
     max_in_flight: usize,
-    /// Also convert the folder's checkpoint to model.safetensors now (in the folder, or in its
-    /// cache when the folder is read-only), so the stage workers find it.
-    #[arg(long)]
-    convert_weights: bool,
     /// Also serve openpi clients (WebsocketClientPolicy) on this TCP address, e.g.
     /// 127.0.0.1:8000.
     #[arg(long, value_name = "HOST:PORT", requires = "openpi_keymap")]
@@ -79,9 +75,6 @@ pub fn run(args: Args) -> Result<ExitCode> {
     };
     let loaded = vla_gateway::load_policy(&args.policy, &args.processor, options)
         .with_context(|| format!("loading the policy {}", args.policy.display()))?;
-    if args.convert_weights {
-        super::convert::convert_model_dir(&args.policy, false)?;
-    }
     let model_id = match &args.model_id {
         Some(id) => id.clone(),
         None => args
