@@ -4,7 +4,9 @@
 //! What must hold: distribution and batching change no number (every reply equals the
 //! in-process model's actions for the same inputs and noise); batches of several robots form;
 //! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
-//! a replica started later is used without restarting the router; bad input of every kind gets
+//! a replica started later is used without restarting the router; a router restarted on its
+//! port is found again by the workers and robots that were connected to the old one, without
+//! restarting them; bad input of every kind gets
 //! the right typed error without disturbing other robots or any process; a burst beyond the
 //! queues' capacity is refused as overloaded, quickly; a worker whose own queue refuses batches
 //! (as one shared by several routers does) costs no robot an error.
@@ -251,6 +253,68 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
         "only {served} of 40 requests served by the late replica"
     );
     assert!(mesh.router.alive(), "the router exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_restarted_router_is_rejoined_by_its_workers_and_robots_without_restarting_them() {
+    let mut mesh = Mesh::start_with(
+        "restart",
+        &[],
+        &[
+            ("vision", "vision-a", &[]),
+            ("llm", "llm-a", &[]),
+            ("flow", "flow-a", &[]),
+        ],
+    );
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    mesh.router.kill();
+
+    // With no router, a robot hears so within its deadline instead of hanging.
+    const TIMEOUT_MS: u32 = 2000;
+    let p = probe(&mesh.model.config, "tiny", 3, 0, TIMEOUT_MS);
+    let (result, elapsed) = send(&session, &p).await;
+    assert!(
+        result
+            .as_ref()
+            .map_or(true, |r| actions_or_code(r).is_err()),
+        "a reply with actions came from a killed router"
+    );
+    assert!(
+        elapsed <= Duration::from_millis(u64::from(TIMEOUT_MS) + 1000),
+        "a request to a dead router waited {elapsed:?}"
+    );
+
+    // The same port, as a restarted pod or unit would have; nothing else restarts, and the
+    // robot keeps the session it opened before.
+    let downtime = std::time::Instant::now();
+    mesh.router = router(&mesh.model_dir, mesh.port, &[], &mesh.logs);
+    let mut tick = 1;
+    loop {
+        let p = probe(&mesh.model.config, "tiny", 3, tick, TIMEOUT_MS);
+        tick += 1;
+        if let (Ok(reply), _) = send(&session, &p).await {
+            if let Ok(got) = actions_or_code(&reply) {
+                assert!(max_diff(&got, &reference(&mesh.model, &p, FLOW_STEPS)) <= 1e-6);
+                break;
+            }
+        }
+        assert!(
+            downtime.elapsed() < Duration::from_secs(60),
+            "the mesh did not serve again within 60 s of the router's restart:\n{}",
+            mesh.router.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    eprintln!("served again {:?} after the restart", downtime.elapsed());
+    for tick in 1000..1010 {
+        let p = probe(&mesh.model.config, "tiny", 4, tick, 10_000);
+        let (result, _) = send(&session, &p).await;
+        let reply = result.unwrap_or_else(|e| panic!("tick {tick}: no reply: {e}"));
+        let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("tick {tick}: {code}"));
+        assert!(max_diff(&got, &reference(&mesh.model, &p, FLOW_STEPS)) <= 1e-6);
+    }
+    assert!(mesh.all_alive(), "a process exited");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
