@@ -6,7 +6,8 @@
 //! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
 //! a replica started later is used without restarting the router; a router restarted on its
 //! port is found again by the workers and robots that were connected to the old one, without
-//! restarting them; bad input of every kind gets
+//! restarting them; an LLM replica stopped with SIGTERM under load (a scale-down) exits 0 and
+//! costs no robot an error; bad input of every kind gets
 //! the right typed error without disturbing other robots or any process; a burst beyond the
 //! queues' capacity is refused as overloaded, quickly; a worker whose own queue refuses batches
 //! (as one shared by several routers does) costs no robot an error.
@@ -16,6 +17,7 @@ mod common;
 #[path = "observability/http.rs"]
 mod http;
 
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -253,6 +255,82 @@ async fn a_killed_llm_replica_costs_no_reply_and_a_new_one_is_used_without_resta
         "only {served} of 40 requests served by the late replica"
     );
     assert!(mesh.router.alive(), "the router exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_no_robot_an_error()
+{
+    // What a scale-down or a rolling update does to a replica: the robots keep sending from
+    // before the signal until after the replica has exited.
+    let mut mesh = Mesh::start(
+        "sigterm",
+        &["--max-batch", "4", "--max-queue-delay-ms", "5"],
+    );
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let stopped = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..16u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        let (stopped, done) = (Arc::clone(&stopped), Arc::clone(&done));
+        tasks.spawn(async move {
+            let mut after_exit = 0;
+            for tick in 0.. {
+                if done.load(Ordering::Relaxed) {
+                    break;
+                }
+                let exited = stopped.load(Ordering::Relaxed);
+                let p = probe(&model.config, "tiny", robot, tick, 10_000);
+                let (result, _) = send(&session, &p).await;
+                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
+                let got = actions_or_code(&reply)
+                    .unwrap_or_else(|code| panic!("robot {robot} tick {tick}: error {code}"));
+                let d = max_diff(&got, &reference(&model, &p, FLOW_STEPS));
+                assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
+                after_exit += usize::from(exited);
+            }
+            after_exit
+        });
+    }
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let llm_a = mesh.workers.iter_mut().find(|p| p.name == "llm-a").unwrap();
+    let sent = std::process::Command::new("kill")
+        .args(["-TERM", &llm_a.child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill -TERM failed");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(status) = llm_a.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "llm-a still running 20 s after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    assert!(
+        status.success(),
+        "llm-a exited with {status} after SIGTERM:\n{}",
+        llm_a.log_text()
+    );
+    stopped.store(true, Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    done.store(true, Ordering::Relaxed);
+    while let Some(robot) = tasks.join_next().await {
+        assert!(
+            robot.expect("robot task") > 0,
+            "a robot sent nothing after the exit"
+        );
+    }
+    let others_alive = mesh
+        .workers
+        .iter_mut()
+        .filter(|p| p.name != "llm-a")
+        .all(Proc::alive);
+    assert!(mesh.router.alive() && others_alive, "a process exited");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
