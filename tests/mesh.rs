@@ -27,6 +27,24 @@ use vla_runtime::models::foundry_vla::FoundryVla;
 
 const FLOW_STEPS: usize = 8;
 
+/// Sends robot `robot`'s request of `tick` and checks that it is answered with exactly the
+/// in-process model's actions.
+async fn expect_exact(
+    session: &zenoh::Session,
+    model: &FoundryVla,
+    robot: u64,
+    tick: u64,
+    timeout_ms: u32,
+) {
+    let p = probe(&model.config, "tiny", robot, tick, timeout_ms);
+    let (result, _) = send(session, &p).await;
+    let reply = result.unwrap_or_else(|e| panic!("robot {robot} tick {tick}: no reply: {e}"));
+    let got = actions_or_code(&reply)
+        .unwrap_or_else(|code| panic!("robot {robot} tick {tick}: error {code}"));
+    let d = max_diff(&got, &reference(model, &p, FLOW_STEPS));
+    assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
+}
+
 struct Mesh {
     port: u16,
     router: Proc,
@@ -281,13 +299,7 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
                     break;
                 }
                 let exited = stopped.load(Ordering::Relaxed);
-                let p = probe(&model.config, "tiny", robot, tick, 10_000);
-                let (result, _) = send(&session, &p).await;
-                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
-                let got = actions_or_code(&reply)
-                    .unwrap_or_else(|code| panic!("robot {robot} tick {tick}: error {code}"));
-                let d = max_diff(&got, &reference(&model, &p, FLOW_STEPS));
-                assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
+                expect_exact(&session, &model, robot, tick, 10_000).await;
                 after_exit += usize::from(exited);
             }
             after_exit
@@ -386,11 +398,7 @@ async fn a_restarted_router_is_rejoined_by_its_workers_and_robots_without_restar
     }
     eprintln!("served again {:?} after the restart", downtime.elapsed());
     for tick in 1000..1010 {
-        let p = probe(&mesh.model.config, "tiny", 4, tick, 10_000);
-        let (result, _) = send(&session, &p).await;
-        let reply = result.unwrap_or_else(|e| panic!("tick {tick}: no reply: {e}"));
-        let got = actions_or_code(&reply).unwrap_or_else(|code| panic!("tick {tick}: {code}"));
-        assert!(max_diff(&got, &reference(&mesh.model, &p, FLOW_STEPS)) <= 1e-6);
+        expect_exact(&session, &mesh.model, 4, tick, 10_000).await;
     }
     assert!(mesh.all_alive(), "a process exited");
 }
@@ -427,13 +435,7 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
         let (session, model) = (session.clone(), Arc::clone(&mesh.model));
         tasks.spawn(async move {
             for tick in 0..2 {
-                let p = probe(&model.config, "tiny", robot, tick, 20_000);
-                let (result, _) = send(&session, &p).await;
-                let reply = result.unwrap_or_else(|e| panic!("robot {robot}: no reply: {e}"));
-                let got = actions_or_code(&reply)
-                    .unwrap_or_else(|code| panic!("robot {robot} tick {tick}: error {code}"));
-                let d = max_diff(&got, &reference(&model, &p, FLOW_STEPS));
-                assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
+                expect_exact(&session, &model, robot, tick, 20_000).await;
             }
         });
     }
