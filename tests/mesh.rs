@@ -17,7 +17,7 @@ mod common;
 #[path = "observability/http.rs"]
 mod http;
 
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -282,27 +282,32 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
     // before the signal until after the replica has exited.
     let mut mesh = Mesh::start(
         "sigterm",
-        &["--max-batch", "4", "--max-queue-delay-ms", "5"],
+        &["--max-batch", "1", "--max-queue-delay-ms", "0"],
     );
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
-    let stopped = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let done = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // Set once the replica has exited; then each robot counts itself once a request it sent
+    // after the exit is answered, and stops when all have.
+    let exited = Arc::new(AtomicBool::new(false));
+    let served_after_exit = Arc::new(AtomicUsize::new(0));
+    const ROBOTS: u64 = 16;
     let mut tasks = tokio::task::JoinSet::new();
-    for robot in 0..16u64 {
+    for robot in 0..ROBOTS {
         let (session, model) = (session.clone(), Arc::clone(&mesh.model));
-        let (stopped, done) = (Arc::clone(&stopped), Arc::clone(&done));
+        let (exited, served_after_exit) = (Arc::clone(&exited), Arc::clone(&served_after_exit));
         tasks.spawn(async move {
-            let mut after_exit = 0;
+            let mut counted = false;
             for tick in 0.. {
-                if done.load(Ordering::Relaxed) {
+                if served_after_exit.load(Ordering::Relaxed) == ROBOTS as usize {
                     break;
                 }
-                let exited = stopped.load(Ordering::Relaxed);
+                let after_exit = exited.load(Ordering::Relaxed);
                 expect_exact(&session, &model, robot, tick, 10_000).await;
-                after_exit += usize::from(exited);
+                if after_exit && !counted {
+                    counted = true;
+                    served_after_exit.fetch_add(1, Ordering::Relaxed);
+                }
             }
-            after_exit
         });
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
@@ -328,15 +333,19 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
         "llm-a exited with {status} after SIGTERM:\n{}",
         llm_a.log_text()
     );
-    stopped.store(true, Ordering::Relaxed);
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    done.store(true, Ordering::Relaxed);
-    while let Some(robot) = tasks.join_next().await {
-        assert!(
-            robot.expect("robot task") > 0,
-            "a robot sent nothing after the exit"
-        );
-    }
+    exited.store(true, Ordering::Relaxed);
+    // Every robot task ends once all have been served after the exit (each request has a 10 s
+    // deadline, and a robot that gets an error panics its task).
+    let all_served = tokio::time::timeout(Duration::from_secs(60), async {
+        while let Some(robot) = tasks.join_next().await {
+            robot.expect("robot task");
+        }
+    });
+    assert!(
+        all_served.await.is_ok(),
+        "only {} of {ROBOTS} robots were served after the exit within 60 s",
+        served_after_exit.load(Ordering::Relaxed)
+    );
     let others_alive = mesh
         .workers
         .iter_mut()
