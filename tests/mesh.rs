@@ -4,13 +4,13 @@
 //! What must hold: distribution and batching change no number (every reply equals the
 //! in-process model's actions for the same inputs and noise); batches of several robots form;
 //! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
-//! a replica started later is used without restarting the router; a router restarted on its
-//! port is found again by the workers and robots that were connected to the old one, without
-//! restarting them; an LLM replica stopped with SIGTERM under load (a scale-down) exits 0 and
-//! costs no robot an error; bad input of every kind gets
-//! the right typed error without disturbing other robots or any process; a burst beyond the
-//! queues' capacity is refused as overloaded, quickly; a worker whose own queue refuses batches
-//! (as one shared by several routers does) costs no robot an error.
+//! a replica started later is used without restarting the router; an LLM replica stopped with
+//! SIGTERM under load (a scale-down) exits 0 and costs no robot an error; a router restarted on
+//! its port is found again by the workers and robots that were connected to the old one, without
+//! restarting them; bad input of every kind gets the right typed error without disturbing other
+//! robots or any process; a burst beyond the queues' capacity is refused as overloaded, quickly;
+//! a worker whose own queue refuses batches (as one shared by several routers does) costs no
+//! robot an error.
 
 mod common;
 #[allow(dead_code)]
