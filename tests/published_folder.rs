@@ -5,9 +5,9 @@
 //! What must hold: three stage workers started at once on one read-only published folder
 //! convert it once, into the cache folder, keep the folder's name as their model id, and serve
 //! the golden fixture's own weights (every reply equals the in-process model loaded from the
-//! fixture's `model.safetensors`); `infer` on a writable one writes the weights into it and
-//! computes the golden actions; a folder with neither weights nor a checkpoint is refused with
-//! an error that names both.
+//! fixture's `model.safetensors`); `up` on one serves it under the folder's name; `infer` on a
+//! writable one writes the weights into it and computes the golden actions; a folder with
+//! neither weights nor a checkpoint is refused with an error that names both.
 
 mod common;
 
@@ -117,6 +117,36 @@ async fn workers_started_together_on_a_read_only_published_folder_convert_it_onc
     }
     assert!(workers.iter_mut().all(Proc::alive), "a worker exited");
     set_mode(&dir, 0o755);
+}
+
+#[test]
+fn up_on_a_read_only_published_folder_serves_it_under_the_folders_name() {
+    let Some(golden) = golden_dir() else { return };
+    let scratch = scratch("published-up");
+    let dir = published_folder(&golden.join(FIXTURE), &scratch);
+    set_mode(&dir, 0o555);
+    let run = Command::new(BIN)
+        .args(["up", "--model"])
+        .arg(&dir)
+        .args(["--robots", "2", "--rate", "5", "--duration", "2"])
+        .env("VLA_MESH_CACHE", scratch.join("cache"))
+        .output()
+        .unwrap();
+    set_mode(&dir, 0o755);
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "up failed: {stdout}\n{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(
+        stdout.contains("serving model `published` from"),
+        "not served under the folder's name: {stdout}"
+    );
+    assert!(
+        scratch.join("cache").is_dir() && !dir.join("model.safetensors").exists(),
+        "the weights were not converted into the cache"
+    );
 }
 
 #[test]
