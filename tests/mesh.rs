@@ -280,9 +280,18 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
 {
     // What a scale-down or a rolling update does to a replica: the robots keep sending from
     // before the signal until after the replica has exited.
+    let router_metrics = free_port();
+    let router_listen = format!("127.0.0.1:{router_metrics}");
     let mut mesh = Mesh::start(
         "sigterm",
-        &["--max-batch", "1", "--max-queue-delay-ms", "0"],
+        &[
+            "--max-batch",
+            "1",
+            "--max-queue-delay-ms",
+            "0",
+            "--metrics-listen",
+            &router_listen,
+        ],
     );
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
@@ -312,11 +321,22 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
     let llm_a = mesh.workers.iter_mut().find(|p| p.name == "llm-a").unwrap();
-    let sent = std::process::Command::new("kill")
-        .args(["-TERM", &llm_a.child.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success(), "kill -TERM failed");
+    let signal = |name: &str, pid: u32| {
+        let sent = std::process::Command::new("kill")
+            .args([name, &pid.to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success(), "kill {name} failed");
+    };
+    // The tiny model computes a batch in about a millisecond, so a plain SIGTERM rarely finds
+    // one waiting. Stopped for a moment first, the replica has batches in its queue and socket
+    // when the signal is handled: those are the ones the drain must answer `unavailable` for
+    // the router to send elsewhere.
+    let pid = llm_a.child.id();
+    signal("-STOP", pid);
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    signal("-TERM", pid);
+    signal("-CONT", pid);
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     let status = loop {
         if let Some(status) = llm_a.child.try_wait().unwrap() {
@@ -345,6 +365,39 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
         all_served.await.is_ok(),
         "only {} of {ROBOTS} robots were served after the exit within 60 s",
         served_after_exit.load(Ordering::Relaxed)
+    );
+    // The drain did refuse batches, and the router sent each of them again.
+    let llm_a = mesh.workers.iter().find(|p| p.name == "llm-a").unwrap();
+    let log = llm_a.log_text();
+    assert!(
+        !log.contains('\x1b'),
+        "terminal colour codes in a log file:\n{log}"
+    );
+    let refused: f64 = log
+        .lines()
+        .filter(|l| l.contains("stopped"))
+        .find_map(|l| {
+            l.split("refused=")
+                .nth(1)?
+                .split_whitespace()
+                .next()?
+                .parse()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("no `stopped refused=N` line in llm-a's log:\n{log}"));
+    assert!(
+        refused >= 1.0,
+        "llm-a refused nothing while draining:\n{log}"
+    );
+    let retried = scrape(
+        router_metrics,
+        "vla_router_stage_retries_total{",
+        "stage=\"llm\"",
+    );
+    eprintln!("llm-a refused {refused} batches while draining; the router retried {retried}");
+    assert!(
+        retried >= refused,
+        "the router retried {retried} LLM batches; llm-a refused {refused}"
     );
     let others_alive = mesh
         .workers

@@ -11,6 +11,7 @@ mod commands;
 mod fleet;
 mod mesh_args;
 
+use std::io::IsTerminal;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -54,6 +55,9 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| "info,zenoh=warn".into()),
         )
         .with_writer(std::io::stderr)
+        // Colour only for a person at a terminal: journald, `docker logs` and log files get
+        // plain lines that grep and log shippers can read.
+        .with_ansi(std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none())
         .init();
     let cli = Cli::parse();
     let result = match cli.command {

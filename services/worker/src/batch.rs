@@ -88,19 +88,15 @@ pub(crate) fn refuse(query: &Query, frame: &[u8]) {
     }
 }
 
-/// Closes the queue and answers everything still in it with `frame` (`unavailable`); returns
-/// how many.
+/// Closes the queue and answers everything still in it with `frame` (`unavailable`).
 pub(crate) fn refuse_remaining(
     rx: &mut mpsc::Receiver<Pending>,
     frame: &[u8],
     metrics: &WorkerMetrics,
-) -> usize {
+) {
     rx.close();
-    let mut refused = 0;
     while let Ok(pending) = rx.try_recv() {
         metrics.batch_refused(ErrorCode::Unavailable);
         refuse(&pending.query, frame);
-        refused += 1;
     }
-    refused
 }

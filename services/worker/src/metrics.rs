@@ -282,6 +282,14 @@ impl WorkerMetrics {
         }
     }
 
+    /// Batches answered `code` without being processed, so far.
+    pub(crate) fn refused_so_far(&self, code: ErrorCode) -> u64 {
+        self.inner
+            .batches
+            .get(1 + code_index(code))
+            .map_or(0, IntCounter::get)
+    }
+
     /// Items of a batch were answered with results whose arithmetic was `flop` operations.
     pub(crate) fn computed_flop(&self, flop: f64) {
         if flop > 0.0 {

@@ -29,7 +29,7 @@ use std::time::Duration;
 use tokio::sync::{mpsc, watch, Semaphore};
 use tokio::task::JoinHandle;
 use tokio::time::MissedTickBehavior;
-use vla_mesh_protocol::{encode, keys, WorkerInfo, WorkerToken};
+use vla_mesh_protocol::{encode, keys, ErrorCode, WorkerInfo, WorkerToken};
 use vla_runtime::precision::Precision;
 use zenoh::key_expr::KeyExpr;
 use zenoh::liveliness::LivelinessToken;
@@ -393,9 +393,10 @@ impl<S: Stage> ServeLoop<S> {
     ) -> Result<(), WorkerError> {
         let worker = &self.ctx.worker_id;
         self.ctx.metrics.stopping();
+        let refused_before = self.ctx.metrics.refused_so_far(ErrorCode::Unavailable);
         // From here on the callback answers new arrivals `unavailable` itself, so every query
         // that reaches this worker is answered even while it drains.
-        let refused = batch::refuse_remaining(&mut queue, &self.closed, &self.ctx.metrics);
+        batch::refuse_remaining(&mut queue, &self.closed, &self.ctx.metrics);
         // Every slot back means every computing batch has replied.
         let drained = slots.acquire_many(self.capacity).await;
         drop(drained);
@@ -409,6 +410,8 @@ impl<S: Stage> ServeLoop<S> {
         if let Err(err) = declared.info.undeclare().await {
             first_error.get_or_insert(WorkerError::zenoh("undeclaring the info queryable", err));
         }
+        // Those still queued and those that arrived during the drain.
+        let refused = self.ctx.metrics.refused_so_far(ErrorCode::Unavailable) - refused_before;
         tracing::info!(worker = %worker, refused, "stopped");
         first_error.map_or(Ok(()), Err)
     }
