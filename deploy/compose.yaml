@@ -8,7 +8,8 @@
 # Grafana: http://127.0.0.1:3000 (dashboards in the vla-mesh folder); Prometheus:
 # http://127.0.0.1:9090; robots on this host connect to tcp/127.0.0.1:7447. Published ports bind
 # to the host's loopback only. The model is the seeded tiny preset written by the `models`
-# service; for real weights, mount a folder with the converted checkpoint at /models/foundry-vla.
+# service; for real weights, mount a model folder at /models/foundry-vla (a published one with
+# only checkpoints/ is converted once, by the same service).
 name: vla-mesh
 
 x-mesh-process: &mesh-process
@@ -30,7 +31,8 @@ x-mesh-process: &mesh-process
     retries: 60
 
 services:
-  # Writes the model folder once into the shared volume, then exits.
+  # Prepares the model folder in the shared volume, then exits: converts a published folder's
+  # checkpoint (a no-op once converted), or writes the seeded tiny preset when there is none.
   models:
     image: vla-mesh:latest
     build:
@@ -42,7 +44,10 @@ services:
       - models:/models
     entrypoint: ["/bin/sh", "-c"]
     command:
-      - test -f /models/foundry-vla/model.safetensors || vla-mesh init-model --preset tiny --seed 7 --out /models/foundry-vla
+      - >-
+        if [ -d /models/foundry-vla/checkpoints ]; then exec vla-mesh convert --model /models/foundry-vla;
+        elif [ ! -f /models/foundry-vla/model.safetensors ]; then exec vla-mesh init-model --preset tiny --seed 7 --out /models/foundry-vla;
+        fi
 
   # The hub router (`vla-mesh zenohd`; Eclipse's zenohd reads the same file). In a container,
   # 0.0.0.0 is the container's own network only.

@@ -6,8 +6,10 @@
 //! convert it once, into the cache folder, keep the folder's name as their model id, and serve
 //! the golden fixture's own weights (every reply equals the in-process model loaded from the
 //! fixture's `model.safetensors`); `up` on one serves it under the folder's name; `infer` on a
-//! writable one writes the weights into it and computes the golden actions; a folder with
-//! neither weights nor a checkpoint is refused with an error that names both.
+//! writable one writes the weights into it and computes the golden actions; `convert --model`
+//! replaces weights of unknown origin, keeps those converted from the same checkpoint and
+//! converts a new one; a folder with neither weights nor a checkpoint is refused with an error
+//! that names both.
 
 mod common;
 
@@ -203,4 +205,59 @@ fn a_folder_with_neither_weights_nor_a_checkpoint_is_refused_by_name() {
         stderr.contains("model.safetensors or checkpoints/ema_N.pt"),
         "the error does not name what is missing: {stderr}"
     );
+}
+
+#[test]
+fn convert_model_keeps_weights_converted_from_the_same_checkpoint_and_replaces_the_others() {
+    let Some(golden) = golden_dir() else { return };
+    let fixture = golden.join(FIXTURE);
+    let scratch = scratch("published-convert");
+    let dir = published_folder(&fixture, &scratch);
+    let weights = dir.join("model.safetensors");
+    let convert = || {
+        let run = Command::new(BIN)
+            .args(["convert", "--model"])
+            .arg(&dir)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+        assert!(
+            run.status.success(),
+            "convert failed: {stdout}{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        stdout
+    };
+    let modified = || std::fs::metadata(&weights).unwrap().modified().unwrap();
+    let golden_weights = || {
+        let ours = WeightFile::open(&weights).unwrap();
+        let theirs = WeightFile::open(&fixture.join("model.safetensors")).unwrap();
+        let (ours, theirs) = (ours.weights().unwrap(), theirs.weights().unwrap());
+        let name = "vision_language_backbone._model.vit.patch_embedding.conv.weight";
+        assert_eq!(ours.get_any(name).unwrap(), theirs.get_any(name).unwrap());
+    };
+
+    // Weights of unknown origin (no provenance marker) are replaced by the checkpoint's.
+    std::fs::write(&weights, b"not the checkpoint's weights").unwrap();
+    assert!(convert().starts_with("wrote"), "unmarked weights were kept");
+    golden_weights();
+    let first = modified();
+
+    // Run again on the same checkpoint (as a deployment's init step does on every start).
+    let again = convert();
+    assert!(again.contains("up to date"), "{again}");
+    assert_eq!(modified(), first, "up-to-date weights were written again");
+
+    // A new checkpoint of the same name (a newer training run) is converted again.
+    let checkpoint = dir.join("checkpoints/ema_1.pt");
+    let bytes = std::fs::read(&checkpoint).unwrap();
+    std::fs::remove_file(&checkpoint).unwrap();
+    std::thread::sleep(Duration::from_millis(20));
+    std::fs::write(&checkpoint, bytes).unwrap();
+    assert!(
+        convert().starts_with("wrote"),
+        "a new checkpoint was not converted"
+    );
+    assert_ne!(modified(), first);
+    golden_weights();
 }

@@ -7,7 +7,9 @@
 //!   reference server picks it, `checkpoints/ema_N.pt` when config.yaml has `ema.enabled`, else
 //!   `checkpoints/checkpoint_N.pt`, highest N, and written to `DIR/model.safetensors` with its
 //!   provenance marker (or, for a read-only folder, to its cache folder, which is then the one
-//!   to serve): the same code as convert-on-first-use, [`vla_checkpoint::published`]. The
+//!   to serve): the same code as convert-on-first-use, [`vla_checkpoint::published`]. Weights
+//!   whose marker names the same checkpoint are left as they are, so running it again is cheap;
+//!   a newer checkpoint, or weights without a marker, are converted. The
 //!   top-level key (`state_dict` / `ema_state_dict`) is found automatically and the
 //!   `_orig_mod.` / `module.` prefixes are stripped.
 //! - **VAT** (the authors' checkpoint folder: `vision_backbone--STEP_checkpoint.pt`,
@@ -99,8 +101,19 @@ pub fn run(args: Args) -> Result<ExitCode> {
             println!("wrote {}", output.display());
         }
         (None, None, Some(dir)) => {
-            let prepared = convert_model_dir(&dir, true)?;
-            println!("wrote {}", prepared.weights.display());
+            // Weights this command converted from the same checkpoint are kept, so a deployment
+            // can run it on every start; weights of unknown origin are replaced, as asked.
+            let mut prepared = convert_model_dir(&dir, false)?;
+            if prepared.origin == WeightsOrigin::AsGiven {
+                prepared = convert_model_dir(&dir, true)?;
+            }
+            match prepared.origin {
+                WeightsOrigin::UpToDate => println!(
+                    "{} is up to date with its checkpoint",
+                    prepared.weights.display()
+                ),
+                _ => println!("wrote {}", prepared.weights.display()),
+            }
         }
         _ => bail!("give either CHECKPOINT --output FILE, or --model DIR"),
     }
