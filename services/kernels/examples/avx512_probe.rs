@@ -16,6 +16,9 @@
 //!   512 KiB); A stays in L1.
 //! - The ceiling and the block on both cores at once, one thread each: whether the cores keep their
 //!   rate when both are busy (shared units, a shared clock or a busy host show up here).
+//! - `VPDPBUSD` (AVX-512 VNNI, u8 × s8 into i32) the same way as the bf16 ceiling, its 128
+//!   integer operations per instruction counted as FLOPs: the ceiling an int8 (W8A8) path would
+//!   have. BENCHMARKS.md (nineteenth round) says why there is none.
 //!
 //! Each line prints GFLOP/s per core and its ratio to the first line, measured in the same run.
 //! Compare the kernel's own single-thread rate: `RAYON_NUM_THREADS=1 gemm_bench`.
@@ -57,6 +60,7 @@ fn main() {
             Case::Block { w_bytes: 32 << 10 },
             2,
         ),
+        ("VPDPBUSD (int8), registers only", Case::Int8Dot, 1),
     ];
     let mut first = None;
     for (name, case, threads) in cases {
@@ -85,6 +89,17 @@ fn main() {
                     .fold(f64::INFINITY, f64::min);
                 probe::BLOCK_FLOPS / secs / 1e9
             }
+            Case::Int8Dot if !is_x86_feature_detected!("avx512vnni") => {
+                println!("{name:>46}: this CPU lacks AVX-512 VNNI");
+                continue;
+            }
+            Case::Int8Dot => {
+                let secs = (0..3)
+                    // SAFETY: AVX-512F and AVX-512 VNNI were detected above.
+                    .map(|_| unsafe { probe::int8_dot() })
+                    .fold(f64::INFINITY, f64::min);
+                probe::INT8_DOT_OPS / secs / 1e9
+            }
         };
         let base = *first.get_or_insert(gflops);
         println!(
@@ -101,6 +116,8 @@ enum Case {
     Ceiling(vla_kernels::Unit),
     /// The register block with W cycling through `w_bytes` (whole 32 KiB slices).
     Block { w_bytes: usize },
+    /// `VPDPBUSD` alone on register operands.
+    Int8Dot,
 }
 
 #[cfg(not(target_arch = "x86_64"))]
@@ -127,6 +144,49 @@ mod probe {
     /// Floating-point operations of one thread's [`block`]: 24 `VDPBF16PS` per pair, each 16
     /// lanes × 2 pairs × 2 operations.
     pub const BLOCK_FLOPS: f64 = (BLOCK_CALLS * PAIRS as u64 * 24 * 64) as f64;
+
+    /// Rounds of [`int8_dot`], each 24 `VPDPBUSD`.
+    const INT8_ROUNDS: u64 = 1 << 22;
+
+    /// Integer operations of [`int8_dot`]: 24 `VPDPBUSD` per round, each 16 lanes × 4 byte
+    /// products × 2 operations.
+    pub const INT8_DOT_OPS: f64 = (INT8_ROUNDS * 24 * 128) as f64;
+
+    /// Seconds for [`INT8_ROUNDS`] rounds of 24 independent `VPDPBUSD` on register operands (as
+    /// [`vla_kernels::measure_ceiling`] times `VDPBF16PS`).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX-512 VNNI.
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    pub unsafe fn int8_dot() -> f64 {
+        let start = std::time::Instant::now();
+        // SAFETY: registers only; zmm0-23 accumulate, zmm24/25 are the operands.
+        unsafe {
+            asm!(
+                "vpxord zmm24, zmm24, zmm24",
+                "vpternlogd zmm25, zmm25, zmm25, 0xff",
+                "2:",
+                "vpdpbusd zmm0, zmm24, zmm25", "vpdpbusd zmm1, zmm24, zmm25",
+                "vpdpbusd zmm2, zmm24, zmm25", "vpdpbusd zmm3, zmm24, zmm25",
+                "vpdpbusd zmm4, zmm24, zmm25", "vpdpbusd zmm5, zmm24, zmm25",
+                "vpdpbusd zmm6, zmm24, zmm25", "vpdpbusd zmm7, zmm24, zmm25",
+                "vpdpbusd zmm8, zmm24, zmm25", "vpdpbusd zmm9, zmm24, zmm25",
+                "vpdpbusd zmm10, zmm24, zmm25", "vpdpbusd zmm11, zmm24, zmm25",
+                "vpdpbusd zmm12, zmm24, zmm25", "vpdpbusd zmm13, zmm24, zmm25",
+                "vpdpbusd zmm14, zmm24, zmm25", "vpdpbusd zmm15, zmm24, zmm25",
+                "vpdpbusd zmm16, zmm24, zmm25", "vpdpbusd zmm17, zmm24, zmm25",
+                "vpdpbusd zmm18, zmm24, zmm25", "vpdpbusd zmm19, zmm24, zmm25",
+                "vpdpbusd zmm20, zmm24, zmm25", "vpdpbusd zmm21, zmm24, zmm25",
+                "vpdpbusd zmm22, zmm24, zmm25", "vpdpbusd zmm23, zmm24, zmm25",
+                "dec rcx",
+                "jnz 2b",
+                inout("rcx") INT8_ROUNDS => _,
+                clobber_abi("C"),
+                options(nostack, nomem),
+            )
+        };
+        start.elapsed().as_secs_f64()
+    }
 
     /// [`BLOCK_CALLS`] calls of the 6 × 4 block over [`PAIRS`] pairs each, W's slice advancing
     /// through `w_bytes` from call to call.
