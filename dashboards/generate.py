@@ -396,7 +396,7 @@ def fleet():
             ],
             stack=True,
         ),
-        8,
+        6,
         8,
     )
     lay.add(
@@ -411,7 +411,7 @@ def fleet():
                 )
             ],
         ),
-        8,
+        6,
         8,
     )
     lay.add(
@@ -427,7 +427,24 @@ def fleet():
             ],
             stack=True,
         ),
+        6,
         8,
+    )
+    lay.add(
+        timeseries(
+            "Robots over their share / s",
+            "Requests refused overloaded because their robot already had the router's "
+            "--max-requests-per-robot in flight: a robot that stopped waiting for its answers. "
+            "The other robots keep their share of the queues.",
+            "reqps",
+            [
+                (
+                    f"sum by (model) (rate(vla_router_robot_limit_refusals_total{{{m}}}[{RI}]))",
+                    "{{model}}",
+                )
+            ],
+        ),
+        6,
         8,
     )
     lay.row("Capacity")

@@ -5,12 +5,14 @@
 //! in-process model's actions for the same inputs and noise); batches of several robots form;
 //! a SIGKILLed LLM replica costs no request its single reply, nobody waits past a deadline, and
 //! a replica started later is used without restarting the router; an LLM replica stopped with
-//! SIGTERM under load (a scale-down) exits 0 and costs no robot an error; a router restarted on
+//! SIGTERM under load (a scale-down) exits 0, answers the batches it had queued `unavailable`
+//! and the router serves them elsewhere, costing no robot an error; a router restarted on
 //! its port is found again by the workers and robots that were connected to the old one, without
 //! restarting them; bad input of every kind gets the right typed error without disturbing other
 //! robots or any process; a burst beyond the queues' capacity is refused as overloaded, quickly;
 //! a worker whose own queue refuses batches (as one shared by several routers does) costs no
-//! robot an error.
+//! robot an error; a robot with more requests in flight than its share has the rest refused
+//! while another robot is served.
 
 mod common;
 #[allow(dead_code)]
@@ -527,6 +529,87 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
         "",
     );
     assert_eq!(failed, 0.0, "a refusal counted as a failed attempt");
+    assert!(mesh.all_alive(), "a process exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
+    let router_metrics = free_port();
+    let router_listen = format!("127.0.0.1:{router_metrics}");
+    let mut mesh = Mesh::start_with(
+        "runaway",
+        &[
+            "--max-requests-per-robot",
+            "2",
+            "--metrics-listen",
+            &router_listen,
+        ],
+        &[
+            ("vision", "vision-a", &[]),
+            ("llm", "llm-a", &[]),
+            ("flow", "flow-a", &[]),
+        ],
+    );
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    // The tiny model answers in milliseconds; with the flow worker stopped, requests stay in
+    // flight as a 1.7B model's would for seconds.
+    let flow = mesh.workers.iter().find(|p| p.name == "flow-a").unwrap();
+    let signal = |name: &str| {
+        let pid = flow.child.id().to_string();
+        let sent = std::process::Command::new("kill")
+            .args([name, &pid])
+            .status()
+            .unwrap();
+        assert!(sent.success(), "kill {name} failed");
+    };
+    signal("-STOP");
+    let spawn = |robot: u64, tick: u64| {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        tokio::spawn(async move {
+            let p = probe(&model.config, "tiny", robot, tick, 20_000);
+            let (result, _) = send(&session, &p).await;
+            let reply = result.expect("a reply");
+            actions_or_code(&reply).map(|got| max_diff(&got, &reference(&model, &p, FLOW_STEPS)))
+        })
+    };
+    let runaway: Vec<_> = (0..6).map(|tick| spawn(7, tick)).collect();
+    // The 4 requests beyond its share are refused while the 2 admitted wait.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while runaway.iter().filter(|t| t.is_finished()).count() < 4 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the requests beyond the robot's share were not refused"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let calm = spawn(8, 0);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    signal("-CONT");
+
+    let calm = calm.await.unwrap();
+    assert!(
+        calm.as_ref().is_ok_and(|d| *d <= 1e-6),
+        "the other robot got {calm:?}"
+    );
+    let (mut served, mut refused) = (0, 0);
+    for task in runaway {
+        match task.await.unwrap() {
+            Ok(d) => {
+                assert!(d <= 1e-6, "differs by {d}");
+                served += 1;
+            }
+            Err(code) if code == "overloaded" => refused += 1,
+            Err(code) => panic!("unexpected {code}"),
+        }
+    }
+    assert_eq!((served, refused), (2, 4));
+    let counted = scrape(
+        router_metrics,
+        "vla_router_robot_limit_refusals_total{",
+        "model=\"tiny\"",
+    );
+    assert_eq!(counted, 4.0, "refusals counted against the robot limit");
     assert!(mesh.all_alive(), "a process exited");
 }
 

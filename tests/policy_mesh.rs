@@ -576,6 +576,9 @@ fn robots_act_through_the_gateway_exactly_like_the_in_process_policy() {
         )
         .unwrap();
         let mut openpi_session = backend.open_session();
+        // Each connection is its own robot to the router (its per-robot share, its logs).
+        let other = backend.open_session();
+        assert_ne!(openpi_session.robot_id(), other.robot_id());
         let mut worst_o = 0f64;
         for (i, call) in calls[..4].iter().enumerate() {
             if i == 2 {

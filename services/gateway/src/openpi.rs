@@ -28,6 +28,7 @@
 
 use std::collections::BTreeMap;
 use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 use tokio::net::TcpListener;
@@ -58,6 +59,9 @@ pub struct OpenpiConfig {
 /// One openpi connection's history.
 #[derive(Debug, Clone)]
 pub struct OpenpiSession {
+    /// The robot id its requests carry (`openpi-N`, the gateway's N-th connection), so the
+    /// router tells connections apart: its per-robot limit and logs are per connection.
+    robot_id: String,
     states: Vec<PosesAndGrippers>,
     frames: Vec<BTreeMap<String, (RgbImage, bool)>>,
     last_rows: Option<Vec<Vec<f64>>>,
@@ -65,11 +69,19 @@ pub struct OpenpiSession {
     infers: usize,
 }
 
+impl OpenpiSession {
+    /// The robot id this connection's requests carry.
+    pub fn robot_id(&self) -> &str {
+        &self.robot_id
+    }
+}
+
 /// The gateway as an openpi backend.
 #[derive(Debug, Clone)]
 pub struct OpenpiBackend {
     front: PolicyFront,
     config: OpenpiConfig,
+    connections: Arc<AtomicU64>,
 }
 
 fn keymap_error(reason: String) -> GatewayError {
@@ -149,7 +161,11 @@ impl OpenpiBackend {
                 }
             }
         }
-        Ok(Self { front, config })
+        Ok(Self {
+            front,
+            config,
+            connections: Arc::new(AtomicU64::new(0)),
+        })
     }
 
     fn state_of(&self, obs: &MappedObservation) -> Result<PosesAndGrippers, BackendError> {
@@ -226,7 +242,9 @@ impl PolicyBackend for OpenpiBackend {
 
     fn open_session(&self) -> OpenpiSession {
         let layout = self.front.layout();
+        let connection = self.connections.fetch_add(1, Ordering::Relaxed);
         OpenpiSession {
+            robot_id: format!("openpi-{connection}"),
             states: Vec::new(),
             frames: Vec::new(),
             last_rows: None,
@@ -282,7 +300,7 @@ impl PolicyBackend for OpenpiBackend {
         let valid = next.infers.min(past);
         let mask = (0..past).map(|i| i >= past - valid).collect();
         let window = ActWindow {
-            robot_id: "openpi".into(),
+            robot_id: session.robot_id.clone(),
             instruction: observation
                 .prompt
                 .unwrap_or_else(|| self.config.default_instruction.clone()),

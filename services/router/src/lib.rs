@@ -27,6 +27,8 @@
 //! - [`replicas`]: liveliness discovery, least-outstanding-work choice, leases;
 //! - `dispatch`: one batch to one replica, failover and retries, per-item fan-out;
 //! - `server`: the queryable and the per-request responder (deadline timer, one reply);
+//! - `robot_limit`: how many of one robot's requests are handled at once, so a runaway robot
+//!   cannot fill the fleet's queues;
 //! - [`metrics`]: the metric catalog (notes/metrics-contract.md) and its handles, registered in
 //!   the router's own registry ([`RouterHandle::registry`]), with readiness
 //!   ([`RouterHandle::readiness`]: a live replica for every stage of every served model) for
@@ -63,6 +65,7 @@ mod dispatch;
 pub mod metrics;
 pub mod model;
 pub mod replicas;
+mod robot_limit;
 mod server;
 pub mod validation;
 
@@ -82,6 +85,7 @@ use crate::dispatch::Dispatcher;
 use crate::metrics::{MetricsSnapshot, RouterMetrics};
 use crate::model::ModelSpec;
 use crate::replicas::ReplicaSet;
+use crate::robot_limit::RobotLimit;
 use crate::server::{ServedPipeline, Shared};
 
 /// One model to serve: the id robots use and the model folder its config is read from.
@@ -117,10 +121,19 @@ pub struct RouterConfig {
     /// Most requests being handled at once, queued or not (default 1024); beyond it a request is
     /// answered `overloaded` before its payload is decoded.
     pub max_requests: usize,
+    /// Most requests of one robot id being handled at once (default
+    /// [`DEFAULT_MAX_REQUESTS_PER_ROBOT`]); beyond it that robot's
+    /// request is answered `overloaded`, and other robots keep their share of the queues.
+    pub max_requests_per_robot: usize,
     /// Whether requests and batches are recorded in the metrics (default true). Off only to
     /// measure what recording costs; replica gauges and readiness are kept either way.
     pub record_metrics: bool,
 }
+
+/// [`RouterConfig::max_requests_per_robot`]'s default. A robot that waits for each plan has one
+/// request in flight, two when it asks for the next chunk while executing the last; four leaves
+/// room for that.
+pub const DEFAULT_MAX_REQUESTS_PER_ROBOT: usize = 4;
 
 impl RouterConfig {
     /// The defaults, serving `models`.
@@ -136,6 +149,7 @@ impl RouterConfig {
             default_timeout: Duration::from_secs(1),
             max_attempts: 3,
             max_requests: 1024,
+            max_requests_per_robot: DEFAULT_MAX_REQUESTS_PER_ROBOT,
             record_metrics: true,
         }
     }
@@ -147,6 +161,7 @@ impl RouterConfig {
             ("max_batch", self.max_batch),
             ("queue_capacity", self.queue_capacity),
             ("max_requests", self.max_requests),
+            ("max_requests_per_robot", self.max_requests_per_robot),
             ("max_attempts", self.max_attempts as usize),
         ];
         for (field, value) in positive {
@@ -505,6 +520,7 @@ pub async fn start(session: Session, config: RouterConfig) -> Result<RouterHandl
         default_timeout: config.default_timeout,
         requests: Arc::new(Semaphore::new(config.max_requests)),
         max_requests: config.max_requests,
+        robots: RobotLimit::new(config.max_requests_per_robot),
         shutdown: shutdown_rx,
     });
     let queryable = session

@@ -12,7 +12,9 @@
 //!    answered `overloaded` before its payload is even decoded, so a flood costs no memory.
 //! 2. On a blocking thread: decode the frame under the configured limits (`invalid_request`),
 //!    look up the model named by the key (`unknown_model`), validate ([`crate::validation`]).
-//! 3. Admission: every stage of the model's pipeline must have a live replica (`unavailable`),
+//! 3. Admission: the robot must have fewer than `max_requests_per_robot` requests in flight
+//!    (`overloaded`, naming the robot; [`crate::robot_limit`]) and every stage of the model's
+//!    pipeline must have a live replica (`unavailable`),
 //!    then the request walks the pipeline: for each stage it moves that stage's input tensors into
 //!    a [`Pending`] item, pushes it into the stage queue (a full queue answers `overloaded` at
 //!    once) and awaits the item's result on a oneshot; outputs join the request's tensors for the
@@ -56,6 +58,7 @@ use crate::dispatch::millis;
 use crate::metrics::{ModelMetrics, RouterMetrics, StageMetrics};
 use crate::model::{ModelSpec, StageSpec};
 use crate::replicas::ReplicaSet;
+use crate::robot_limit::RobotLimit;
 use crate::validation::{validate, ValidRequest};
 use crate::RouterError;
 
@@ -98,6 +101,8 @@ pub(crate) struct Shared {
     pub requests: Arc<Semaphore>,
     /// The number of permits `requests` started with.
     pub max_requests: usize,
+    /// Each robot's share of `requests`.
+    pub robots: Arc<RobotLimit>,
     /// Turns true at shutdown.
     pub shutdown: watch::Receiver<bool>,
 }
@@ -185,6 +190,22 @@ async fn handle(shared: Arc<Shared>, responder: Responder, _permit: OwnedSemapho
         }
         (Ok(_), None) => {
             let err = RouterError::Internal("validated a request for an unserved model".into());
+            responder.send(request_id, Err(err.body())).await;
+            return;
+        }
+    };
+    // Held until the reply is sent, so a robot's place is free once it has its answer.
+    let _robot_slot = match shared.robots.enter(&valid.robot_id) {
+        Ok(slot) => slot,
+        Err(_) => {
+            shared
+                .metrics
+                .model(&pipeline.spec.id)
+                .robot_limit_refused();
+            let err = RouterError::Overloaded {
+                what: format!("the share of robot {:?}", valid.robot_id),
+                limit: shared.robots.limit(),
+            };
             responder.send(request_id, Err(err.body())).await;
             return;
         }

@@ -830,3 +830,88 @@ async fn shutdown_answers_requests_still_in_flight() {
     }
     mesh.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_robot_beyond_its_share_is_refused_at_once_and_other_robots_are_served() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    const SHARE: usize = 2;
+    const FLOW_DELAY: Duration = Duration::from_secs(2);
+    let mesh = Mesh::start(dir, |c| c.max_requests_per_robot = SHARE).await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
+    let slow = Behaviour {
+        delay: FLOW_DELAY,
+        ..Behaviour::default()
+    };
+    let f = mesh.worker(Stage::Flow, "f0", slow, 1).await;
+
+    // A runaway robot sends 6 requests at once while a calm one sends 1.
+    let as_robot = |id: u64, fill: f32, robot: &str| {
+        let (mut request, tensors) = request(&mesh.rules, id, fill, 10_000);
+        request.robot_id = robot.to_owned();
+        (request, tensors)
+    };
+    let mut sent = tokio::task::JoinSet::new();
+    let mut send = |(request, tensors): (InferRequest, Vec<WireTensor>)| {
+        let robot = mesh.robot.clone();
+        sent.spawn(async move {
+            let started = Instant::now();
+            let answer =
+                client::infer(&robot, FLEET, &request, &tensors, Duration::from_secs(10)).await;
+            (
+                request,
+                answer.expect("a decodable reply"),
+                started.elapsed(),
+            )
+        });
+    };
+    for i in 0..6u64 {
+        send(as_robot(100 + i, 0.1 * i as f32, "runaway"));
+    }
+    send(as_robot(200, 0.9, "calm"));
+    let (mut served, mut refused) = (Vec::new(), 0);
+    while let Some(done) = within("every reply", 20, sent.join_next()).await {
+        let (request, answer, elapsed) = done.unwrap();
+        match code(&answer) {
+            None => {
+                let fill = if request.robot_id == "calm" {
+                    0.9
+                } else {
+                    0.1 * (request.request_id - 100) as f32
+                };
+                assert_actions(&answer, &mesh.rules, fill);
+                served.push(request.robot_id);
+            }
+            Some(ErrorCode::Overloaded) => {
+                assert_eq!(request.robot_id, "runaway", "{}", message(&answer));
+                assert!(
+                    message(&answer).contains("\"runaway\""),
+                    "the refusal does not name the robot: {}",
+                    message(&answer)
+                );
+                assert!(
+                    elapsed < FLOW_DELAY,
+                    "a refusal waited {elapsed:?}, as long as a computed request"
+                );
+                refused += 1;
+            }
+            Some(other) => panic!("unexpected {other:?}: {}", message(&answer)),
+        }
+    }
+    served.sort();
+    assert_eq!(served, ["calm", "runaway", "runaway"]);
+    assert_eq!(refused, 6 - SHARE);
+
+    // Answered requests free the robot's places.
+    let (request, tensors) = as_robot(300, 0.5, "runaway");
+    let again = ask(&mesh, &request, &tensors).await;
+    assert_actions(&again, &mesh.rules, 0.5);
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}

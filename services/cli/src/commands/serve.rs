@@ -125,6 +125,10 @@ pub struct RouterArgs {
     /// Requests each stage queue holds before new ones are refused as overloaded.
     #[arg(long, default_value_t = 64)]
     pub queue_capacity: usize,
+    /// Most requests of one robot (by its robot_id) handled at once; beyond it that robot is
+    /// answered overloaded, so one runaway robot cannot fill the queues every robot shares.
+    #[arg(long, default_value_t = vla_router::DEFAULT_MAX_REQUESTS_PER_ROBOT)]
+    pub max_requests_per_robot: usize,
     /// Deadline of requests that carry none, in milliseconds.
     #[arg(long, default_value_t = 10_000)]
     pub default_timeout_ms: u64,
@@ -150,6 +154,7 @@ impl RouterArgs {
         config.max_batch = self.max_batch;
         config.max_queue_delay = Duration::from_millis(self.max_queue_delay_ms);
         config.queue_capacity = self.queue_capacity;
+        config.max_requests_per_robot = self.max_requests_per_robot;
         config.default_timeout = Duration::from_millis(self.default_timeout_ms);
         config.limits.max_frame_bytes = self.max_frame_bytes;
         Ok(config)

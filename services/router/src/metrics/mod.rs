@@ -36,6 +36,10 @@ pub const REQUESTS_TOTAL: &str = "vla_router_requests_total";
 pub const REQUEST_DURATION_SECONDS: &str = "vla_router_request_duration_seconds";
 /// `vla_router_deadline_misses_total{model}`: requests answered `deadline_exceeded`.
 pub const DEADLINE_MISSES_TOTAL: &str = "vla_router_deadline_misses_total";
+/// `vla_router_robot_limit_refusals_total{model}`: requests answered `overloaded` because their
+/// robot had `max_requests_per_robot` in flight already (beyond the contract; also counted in
+/// [`REQUESTS_TOTAL`]).
+pub const ROBOT_LIMIT_REFUSALS_TOTAL: &str = "vla_router_robot_limit_refusals_total";
 /// `vla_router_stage_queue_seconds{model, stage}`: time in the stage queue until the batch left.
 pub const STAGE_QUEUE_SECONDS: &str = "vla_router_stage_queue_seconds";
 /// `vla_router_stage_compute_seconds{model, stage}`: batch sent to batch reply.
@@ -85,6 +89,7 @@ pub struct ModelMetrics {
     outcomes: Vec<IntCounter>,
     duration: Histogram,
     deadline_misses: IntCounter,
+    robot_limit_refusals: IntCounter,
 }
 
 impl ModelMetrics {
@@ -99,6 +104,13 @@ impl ModelMetrics {
         self.duration.observe(elapsed.as_secs_f64());
         if error == Some(ErrorCode::DeadlineExceeded) {
             self.deadline_misses.inc();
+        }
+    }
+
+    /// A request was refused because its robot had its most requests in flight.
+    pub fn robot_limit_refused(&self) {
+        if self.record {
+            self.robot_limit_refusals.inc();
         }
     }
 }
@@ -232,6 +244,13 @@ impl RouterMetrics {
             &["model"],
         )
         .map_err(register_err)?;
+        let robot_limit = counter_vec(
+            r,
+            ROBOT_LIMIT_REFUSALS_TOTAL,
+            "Requests answered overloaded because their robot had its most requests in flight.",
+            &["model"],
+        )
+        .map_err(register_err)?;
         let queue_seconds = histogram_vec(
             r,
             STAGE_QUEUE_SECONDS,
@@ -322,6 +341,7 @@ impl RouterMetrics {
                 outcomes,
                 duration: duration.with_label_values(&[model]),
                 deadline_misses: misses.with_label_values(&[model]),
+                robot_limit_refusals: robot_limit.with_label_values(&[model]),
             })
         };
         let mut models = HashMap::new();
