@@ -63,6 +63,7 @@ pub(crate) struct Amx;
 
 impl Kernel for Amx {
     const MC: usize = 512;
+    const ROW_STEP: usize = 32;
 
     fn panel_bytes(rows: usize, k_pad: usize) -> usize {
         rows.next_multiple_of(16) * k_pad * 2

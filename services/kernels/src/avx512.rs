@@ -39,6 +39,7 @@ pub(crate) struct Avx512Bf16;
 
 impl Kernel for Avx512Bf16 {
     const MC: usize = 192;
+    const ROW_STEP: usize = MR;
 
     fn panel_bytes(rows: usize, k_pad: usize) -> usize {
         rows * k_pad * 2

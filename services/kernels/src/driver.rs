@@ -23,6 +23,12 @@ pub(crate) trait Kernel {
     /// Largest row block converted into one panel.
     const MC: usize;
 
+    /// The row count the register blocks tile without a remainder (AMX: a pair of 16-row tiles;
+    /// AVX-512: one 6-row register block). Rows are split between threads and into blocks at
+    /// multiples of it, and no finer: a coarser step would leave one thread more rows than the
+    /// other (560 prompt rows at a step of 32 are 288 and 272).
+    const ROW_STEP: usize;
+
     /// Bytes of panel needed for `rows` rows at reduction depth `k_pad`.
     fn panel_bytes(rows: usize, k_pad: usize) -> usize;
 
@@ -131,7 +137,7 @@ pub(crate) unsafe fn run<K: Kernel>(
         // SAFETY: forwarded contract; this thread owns all of `out`.
         unsafe { rows_serial::<K>(a, m, w, out, accumulate) };
     } else if m >= MIN_ROWS_PER_THREAD * threads {
-        let rows_per_task = m.div_ceil(threads).next_multiple_of(32);
+        let rows_per_task = m.div_ceil(threads).next_multiple_of(K::ROW_STEP);
         out.par_chunks_mut(rows_per_task * n)
             .zip(a.par_chunks(rows_per_task * k))
             .for_each(|(out, a)| {
@@ -208,7 +214,7 @@ unsafe fn blocks_serial<K: Kernel>(
     convert: impl Fn(usize, usize, *mut u8),
 ) {
     let n = w.n();
-    let block_rows = even_blocks(m, K::MC);
+    let block_rows = even_blocks(m, K::MC, K::ROW_STEP);
     let mut panel = take(Slot::Panel, K::panel_bytes(block_rows, w.k_pad()));
     for (b, out) in out.chunks_mut(block_rows * n).enumerate() {
         let rows = out.len() / n;
@@ -231,12 +237,12 @@ unsafe fn blocks_serial<K: Kernel>(
 }
 
 /// Rows per block when `m` rows are cut into as few blocks of at most `mc` rows as possible,
-/// all about the same size (whole row pairs, 32 rows, but the last): 560 rows in blocks of at
+/// all about the same size (whole multiples of `step`, but the last): 560 rows in blocks of at
 /// most 512 are two of 288 and 272, not 512 and a 48-row block that reuses each weight tile
 /// only three times.
-fn even_blocks(m: usize, mc: usize) -> usize {
+fn even_blocks(m: usize, mc: usize, step: usize) -> usize {
     let blocks = m.div_ceil(mc).max(1);
-    m.div_ceil(blocks).next_multiple_of(32).min(mc)
+    m.div_ceil(blocks).next_multiple_of(step).min(mc)
 }
 
 /// One row block: panel converted once (in parallel when large), strips split across threads.

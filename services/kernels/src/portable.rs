@@ -30,6 +30,7 @@ pub(crate) struct Portable;
 
 impl Kernel for Portable {
     const MC: usize = 128;
+    const ROW_STEP: usize = MR;
 
     fn panel_bytes(rows: usize, k_pad: usize) -> usize {
         rows * k_pad * 4
