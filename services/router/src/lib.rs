@@ -122,8 +122,8 @@ pub struct RouterConfig {
     /// answered `overloaded` before its payload is decoded.
     pub max_requests: usize,
     /// Most requests of one robot id being handled at once (default
-    /// [`DEFAULT_MAX_REQUESTS_PER_ROBOT`]); beyond it that robot's
-    /// request is answered `overloaded`, and other robots keep their share of the queues.
+    /// [`DEFAULT_MAX_REQUESTS_PER_ROBOT`]); beyond it that robot's request is answered
+    /// `overloaded`, and other robots keep their share of the queues.
     pub max_requests_per_robot: usize,
     /// Whether requests and batches are recorded in the metrics (default true). Off only to
     /// measure what recording costs; replica gauges and readiness are kept either way.
