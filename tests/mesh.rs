@@ -323,13 +323,6 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
     let llm_a = mesh.workers.iter_mut().find(|p| p.name == "llm-a").unwrap();
-    let signal = |name: &str, pid: u32| {
-        let sent = std::process::Command::new("kill")
-            .args([name, &pid.to_string()])
-            .status()
-            .unwrap();
-        assert!(sent.success(), "kill {name} failed");
-    };
     // The tiny model computes a batch in about a millisecond, so a plain SIGTERM rarely finds
     // one waiting. Stopped for a moment first, the replica has batches in its queue and socket
     // when the signal is handled: those are the ones the drain must answer `unavailable` for
@@ -555,15 +548,8 @@ async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
     // The tiny model answers in milliseconds; with the flow worker stopped, requests stay in
     // flight as a 1.7B model's would for seconds.
     let flow = mesh.workers.iter().find(|p| p.name == "flow-a").unwrap();
-    let signal = |name: &str| {
-        let pid = flow.child.id().to_string();
-        let sent = std::process::Command::new("kill")
-            .args([name, &pid])
-            .status()
-            .unwrap();
-        assert!(sent.success(), "kill {name} failed");
-    };
-    signal("-STOP");
+    let pid = flow.child.id();
+    signal("-STOP", pid);
     let spawn = |robot: u64, tick: u64| {
         let (session, model) = (session.clone(), Arc::clone(&mesh.model));
         tokio::spawn(async move {
@@ -585,7 +571,7 @@ async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
     }
     let calm = spawn(8, 0);
     tokio::time::sleep(Duration::from_millis(200)).await;
-    signal("-CONT");
+    signal("-CONT", pid);
 
     let calm = calm.await.unwrap();
     assert!(
@@ -611,6 +597,15 @@ async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
     );
     assert_eq!(counted, 4.0, "refusals counted against the robot limit");
     assert!(mesh.all_alive(), "a process exited");
+}
+
+/// Sends signal `name` (`-STOP`, `-TERM`, ...) to process `pid`.
+fn signal(name: &str, pid: u32) {
+    let sent = std::process::Command::new("kill")
+        .args([name, &pid.to_string()])
+        .status()
+        .unwrap();
+    assert!(sent.success(), "kill {name} {pid} failed");
 }
 
 /// The sum of the samples on `port`'s `/metrics` whose line starts with `series` and contains
