@@ -28,6 +28,7 @@
 //! Metrics: the queue-depth gauge is set after every change of the queue ([`StageQueue::with`]),
 //! and each item's time in the queue is observed when its batch is popped.
 
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -94,7 +95,13 @@ pub(crate) struct StageQueue {
     queue: Mutex<AdmissionQueue<Pending>>,
     wake: Arc<Notify>,
     metrics: Arc<StageMetrics>,
+    /// The round trips (batch sent to reply) of the stage's last answered batches, oldest first.
+    recent_answers: Mutex<VecDeque<Duration>>,
 }
+
+/// Answered batches [`StageQueue::fastest_recent`] looks back over: enough that one fast batch
+/// lingers for a while, few enough that a slower replacement model shows within seconds.
+const RECENT_ANSWERS: usize = 16;
 
 impl StageQueue {
     /// A queue of `capacity` items woken through `wake`, its depth reported to `metrics`.
@@ -103,6 +110,7 @@ impl StageQueue {
             queue: Mutex::new(AdmissionQueue::new(capacity)),
             wake,
             metrics,
+            recent_answers: Mutex::new(VecDeque::with_capacity(RECENT_ANSWERS)),
         }
     }
 
@@ -129,6 +137,29 @@ impl StageQueue {
             self.wake.notify_one();
         }
         result
+    }
+
+    /// A batch of this stage was answered `took` after it was sent.
+    pub fn answered(&self, took: Duration) {
+        let mut recent = self
+            .recent_answers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        if recent.len() == RECENT_ANSWERS {
+            recent.pop_front();
+        }
+        recent.push_back(took);
+    }
+
+    /// The fastest of the stage's last answered batches (none before the first): as far as the
+    /// router has seen lately, no item sent to the stage now is answered sooner. The fastest, not
+    /// a typical time, so that a request is refused for it only when it truly cannot make it.
+    pub fn fastest_recent(&self) -> Option<Duration> {
+        let recent = self
+            .recent_answers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        recent.iter().min().copied()
     }
 
     /// Puts already-admitted items back at the head (a failed batch that no single replica

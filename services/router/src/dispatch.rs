@@ -183,6 +183,7 @@ pub(crate) async fn run_batch(
         let failure = match result {
             Ok((reply, per_item)) => {
                 lease.computed();
+                ctx.queue.answered(sent_at.elapsed());
                 deliver(&ctx, batch, reply, per_item, sent_at);
                 return;
             }

@@ -45,6 +45,10 @@
 //!   `unavailable` at once rather than held in case a replica returns: a robot should fall back
 //!   now, not after its deadline. Batches in flight on a vanished replica are retried on another
 //!   one when there is one.
+//! - A request whose time left is shorter than the fastest its remaining stages answered
+//!   lately (the fastest of each stage's last 16 batches, summed) is answered
+//!   `deadline_exceeded` before the next stage, rather than computed and then missed: the robot
+//!   hears at once, and the workers spend nothing on it.
 //! - A full queue answers `overloaded` immediately; that includes a later stage's queue, which can
 //!   refuse a request that already passed earlier stages (each stage's queue is bounded on its
 //!   own).
@@ -293,6 +297,20 @@ pub enum RouterError {
         /// The request's budget.
         timeout_ms: u64,
     },
+    /// The time left before the deadline is shorter than the fastest the remaining stages
+    /// answered lately, so the request is refused before they compute for it.
+    #[error(
+        "the deadline leaves {left_ms} ms, and the stages from {stage} on answered no faster \
+         than {needed_ms} ms lately; refused before computing"
+    )]
+    DeadlineUnreachable {
+        /// The first stage the request has not been through.
+        stage: Stage,
+        /// Time left before the deadline.
+        left_ms: u64,
+        /// The sum of those stages' fastest recent answers.
+        needed_ms: u64,
+    },
     /// The router is stopping.
     #[error("the router is shutting down")]
     ShuttingDown,
@@ -318,7 +336,9 @@ impl RouterError {
             RouterError::UnknownModel { .. } => ErrorCode::UnknownModel,
             RouterError::Overloaded { .. } => ErrorCode::Overloaded,
             RouterError::ShuttingDown => ErrorCode::Unavailable,
-            RouterError::DeadlineExceeded { .. } => ErrorCode::DeadlineExceeded,
+            RouterError::DeadlineExceeded { .. } | RouterError::DeadlineUnreachable { .. } => {
+                ErrorCode::DeadlineExceeded
+            }
             _ => ErrorCode::Internal,
         }
     }

@@ -19,6 +19,8 @@
 //!    a [`Pending`] item, pushes it into the stage queue (a full queue answers `overloaded` at
 //!    once) and awaits the item's result on a oneshot; outputs join the request's tensors for the
 //!    next stage.
+//!    Before each stage, a request whose time left is shorter than the fastest that stage and
+//!    the later ones answered lately is answered `deadline_exceeded` at once.
 //! 4. The walk races the request's deadline (arrival + `timeout_ms`, or the default): at the
 //!    deadline the request is answered `deadline_exceeded` even if a batch holding it is still in
 //!    flight. Dropping the walk closes the item's oneshot, which is how queues and batches learn
@@ -316,6 +318,10 @@ async fn walk(
         .enumerate()
     {
         at_stage.store(index, Ordering::Relaxed);
+        if let Some(err) = deadline_unreachable(pipeline, index, deadline) {
+            pipeline.rejected_at(index, ErrorCode::DeadlineExceeded);
+            return Err(err.body());
+        }
         let item = BatchItem {
             request_id,
             robot_id: robot_id.clone(),
@@ -340,6 +346,27 @@ async fn walk(
         Some(result) => Ok((timings, result)),
         None => Err(RouterError::Internal(format!("the pipeline produced no {name:?}")).body()),
     }
+}
+
+/// Refuses a request at stage `from` when the time left before its deadline is shorter than
+/// the fastest that stage and those after it answered lately (stages not yet answered count
+/// nothing): it cannot be served in time, so none of them should compute for it.
+fn deadline_unreachable(
+    pipeline: &ServedPipeline,
+    from: usize,
+    deadline: Instant,
+) -> Option<RouterError> {
+    let needed: Duration = pipeline.queues[from..]
+        .iter()
+        .filter_map(|q| q.fastest_recent())
+        .sum();
+    let left = deadline.saturating_duration_since(Instant::now());
+    let ms = |d: Duration| u64::try_from(d.as_millis()).unwrap_or(u64::MAX);
+    (left < needed).then(|| RouterError::DeadlineUnreachable {
+        stage: pipeline.spec.stages[from].stage,
+        left_ms: ms(left),
+        needed_ms: ms(needed),
+    })
 }
 
 /// One stage of the walk: moves the stage's inputs out of `bag` into a queued item and awaits

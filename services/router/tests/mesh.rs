@@ -915,3 +915,58 @@ async fn a_robot_beyond_its_share_is_refused_at_once_and_other_robots_are_served
     }
     mesh.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_deadline_shorter_than_the_pipelines_fastest_recent_answer_is_refused_before_computing() {
+    let Some(dir) = golden_model_dir() else {
+        return;
+    };
+    const FLOW_DELAY: Duration = Duration::from_millis(600);
+    let mesh = Mesh::start(dir, |_| {}).await;
+    let v = mesh
+        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
+        .await;
+    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
+    let slow = Behaviour {
+        delay: FLOW_DELAY,
+        ..Behaviour::default()
+    };
+    let f = mesh.worker(Stage::Flow, "f0", slow, 1).await;
+
+    // Before any answer the router knows nothing, and a short budget is tried (and missed).
+    let (req, tensors) = request(&mesh.rules, 1, 0.1, 300);
+    assert_eq!(
+        code(&ask(&mesh, &req, &tensors).await),
+        Some(ErrorCode::DeadlineExceeded)
+    );
+    let (req, tensors) = request(&mesh.rules, 2, 0.2, 5000);
+    assert_actions(&ask(&mesh, &req, &tensors).await, &mesh.rules, 0.2);
+    assert_eq!(v.items().len(), 2);
+
+    // Now the pipeline's fastest answer is known to take the flow stage's 600 ms, so a 300 ms
+    // budget cannot be met: refused at once, and no worker sees it.
+    let (req, tensors) = request(&mesh.rules, 3, 0.3, 300);
+    let started = Instant::now();
+    let answer = ask(&mesh, &req, &tensors).await;
+    let elapsed = started.elapsed();
+    assert_eq!(code(&answer), Some(ErrorCode::DeadlineExceeded));
+    assert!(
+        message(&answer).contains("refused before computing"),
+        "{}",
+        message(&answer)
+    );
+    assert!(
+        elapsed < Duration::from_millis(250),
+        "refused after {elapsed:?}, not at once"
+    );
+    let seen: Vec<u64> = v.items().iter().map(|i| i.request_id).collect();
+    assert_eq!(seen, [1, 2], "the hopeless request reached a worker");
+
+    // A budget the pipeline can meet is still served.
+    let (req, tensors) = request(&mesh.rules, 4, 0.4, 5000);
+    assert_actions(&ask(&mesh, &req, &tensors).await, &mesh.rules, 0.4);
+    for w in [v, l, f] {
+        w.stop().await;
+    }
+    mesh.stop().await;
+}
