@@ -839,15 +839,11 @@ async fn a_robot_beyond_its_share_is_refused_at_once_and_other_robots_are_served
     const SHARE: usize = 2;
     const FLOW_DELAY: Duration = Duration::from_secs(2);
     let mesh = Mesh::start(dir, |c| c.max_requests_per_robot = SHARE).await;
-    let v = mesh
-        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
-        .await;
-    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
     let slow = Behaviour {
         delay: FLOW_DELAY,
         ..Behaviour::default()
     };
-    let f = mesh.worker(Stage::Flow, "f0", slow, 1).await;
+    let [v, l, f] = mesh.pipeline_where(Stage::Flow, "f0", slow).await;
 
     // A runaway robot sends 6 requests at once while a calm one sends 1.
     let as_robot = |id: u64, fill: f32, robot: &str| {
@@ -923,15 +919,11 @@ async fn a_deadline_shorter_than_the_pipelines_fastest_recent_answer_is_refused_
     };
     const FLOW_DELAY: Duration = Duration::from_millis(600);
     let mesh = Mesh::start(dir, |_| {}).await;
-    let v = mesh
-        .worker(Stage::Vision, "v0", Behaviour::default(), 1)
-        .await;
-    let l = mesh.worker(Stage::Llm, "l0", Behaviour::default(), 1).await;
     let slow = Behaviour {
         delay: FLOW_DELAY,
         ..Behaviour::default()
     };
-    let f = mesh.worker(Stage::Flow, "f0", slow, 1).await;
+    let [v, l, f] = mesh.pipeline_where(Stage::Flow, "f0", slow).await;
 
     // Before any answer the router knows nothing, and a short budget is tried (and missed).
     let (req, tensors) = request(&mesh.rules, 1, 0.1, 300);
