@@ -282,8 +282,7 @@ async fn an_llm_replica_stopped_with_sigterm_under_load_exits_cleanly_and_costs_
 {
     // What a scale-down or a rolling update does to a replica: the robots keep sending from
     // before the signal until after the replica has exited.
-    let router_metrics = free_port();
-    let router_listen = format!("127.0.0.1:{router_metrics}");
+    let (router_metrics, router_listen) = metrics_endpoint();
     let mut mesh = Mesh::start(
         "sigterm",
         &[
@@ -465,9 +464,8 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
     // The vision worker computes one batch and queues one more; the router keeps up to 16
     // one-item batches outstanding at it. That is what a worker shared by several routers looks
     // like to each of them: its queue is full although their own counts say there is room.
-    let (worker_metrics, router_metrics) = (free_port(), free_port());
-    let worker_listen = format!("127.0.0.1:{worker_metrics}");
-    let router_listen = format!("127.0.0.1:{router_metrics}");
+    let (worker_metrics, worker_listen) = metrics_endpoint();
+    let (router_metrics, router_listen) = metrics_endpoint();
     let small_queue = ["--queue-depth", "1", "--metrics-listen", &worker_listen];
     let mut mesh = Mesh::start_with(
         "refusing",
@@ -527,8 +525,7 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
-    let router_metrics = free_port();
-    let router_listen = format!("127.0.0.1:{router_metrics}");
+    let (router_metrics, router_listen) = metrics_endpoint();
     let mut mesh = Mesh::start_with(
         "runaway",
         &[
@@ -597,6 +594,12 @@ async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
     );
     assert_eq!(counted, 4.0, "refusals counted against the robot limit");
     assert!(mesh.all_alive(), "a process exited");
+}
+
+/// A free loopback port for a process's `--metrics-listen`, and the flag's value.
+fn metrics_endpoint() -> (u16, String) {
+    let port = free_port();
+    (port, format!("127.0.0.1:{port}"))
 }
 
 /// Sends signal `name` (`-STOP`, `-TERM`, ...) to process `pid`.
