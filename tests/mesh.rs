@@ -12,7 +12,9 @@
 //! robots or any process; a burst beyond the queues' capacity is refused as overloaded, quickly;
 //! a worker whose own queue refuses batches (as one shared by several routers does) costs no
 //! robot an error; a robot with more requests in flight than its share has the rest refused
-//! while another robot is served.
+//! while another robot is served; processes that may lock memory pass frames through each
+//! other's zenoh shared-memory pools, and one that may not (or whose config file says no)
+//! stays off shared memory and is served all the same.
 
 mod common;
 #[allow(dead_code)]
@@ -594,6 +596,153 @@ async fn a_runaway_robot_gets_its_share_and_costs_the_other_robots_nothing() {
     );
     assert_eq!(counted, 4.0, "refusals counted against the robot limit");
     assert!(mesh.all_alive(), "a process exited");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_that_is_safe() {
+    let logs = scratch("shared-memory");
+    let model_dir = tiny_model(&logs);
+    let port = free_port();
+    let network_only = logs.join("network-only.json5");
+    std::fs::write(
+        &network_only,
+        "{ transport: { shared_memory: { enabled: false } } }",
+    )
+    .unwrap();
+    let network_only = network_only.display().to_string();
+    let privileged = may_lock_without_limit();
+    // A worker as an unprivileged service runs: no CAP_IPC_LOCK, 8 MiB of lockable memory.
+    let unprivileged = [
+        "prlimit",
+        "--memlock=8388608:8388608",
+        "setpriv",
+        "--bounding-set",
+        "-ipc_lock",
+        "--inh-caps",
+        "-ipc_lock",
+    ];
+    let llm_args = worker_args("llm", "llm-a", &model_dir, port, &[]);
+    let router = router(&model_dir, port, &["--max-queue-delay-ms", "10"], &logs);
+    let workers = vec![
+        worker("vision", "vision-a", &model_dir, port, &logs),
+        Proc::start_under(&unprivileged, "llm-a", &llm_args, &logs),
+        worker_with(
+            "flow",
+            "flow-a",
+            &model_dir,
+            port,
+            &["--zenoh-config", &network_only],
+            &logs,
+        ),
+    ];
+    let model = Arc::new(FoundryVla::load(&model_dir).unwrap());
+    let mut mesh = Mesh {
+        port,
+        router,
+        workers,
+        model,
+        model_dir,
+        logs,
+    };
+    let session = client(mesh.port).await;
+    mesh.ready(&session).await;
+    let mut robots = tokio::task::JoinSet::new();
+    for robot in 0..4u64 {
+        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
+        robots.spawn(async move {
+            for tick in 0..3 {
+                expect_exact(&session, &model, robot, tick, 10_000).await;
+            }
+        });
+    }
+    while let Some(done) = robots.join_next().await {
+        done.expect("robot task");
+    }
+
+    let said = |proc: &Proc| {
+        let log = proc.log_text();
+        log.lines()
+            .find_map(|l| {
+                l.split_once("zenoh shared memory: ")
+                    .map(|(_, s)| s.to_owned())
+            })
+            .unwrap_or_else(|| panic!("{} logged nothing of shared memory:\n{log}", proc.name))
+    };
+    let router_pools = pools_mapped_by(mesh.router.child.id());
+    let [vision, llm, flow] = &mesh.workers[..] else {
+        unreachable!()
+    };
+    assert!(
+        said(flow).starts_with("off: the zenoh config file"),
+        "{}",
+        said(flow)
+    );
+    assert!(said(llm).contains("RLIMIT_MEMLOCK"), "{}", said(llm));
+    for proc in [llm, flow] {
+        let pools = pools_mapped_by(proc.child.id());
+        assert!(
+            pools.is_empty(),
+            "{} has shared memory off but maps {pools:?}",
+            proc.name
+        );
+    }
+    if privileged {
+        for proc in [&mesh.router, vision] {
+            assert!(said(proc).starts_with("a pool of 64 MiB"), "{}", said(proc));
+        }
+        // The router's batches reached the vision worker through the router's pool, and its
+        // replies came back through the worker's: each maps the other's.
+        let vision_pools = pools_mapped_by(vision.child.id());
+        let both: Vec<_> = router_pools.intersection(&vision_pools).collect();
+        assert!(
+            both.len() >= 2,
+            "the router ({router_pools:?}) and the vision worker ({vision_pools:?}) share {both:?}"
+        );
+    } else {
+        // This machine lets no process lock memory without limit: the guard keeps every
+        // vla-mesh process off shared memory, and the requests above went over the network.
+        eprintln!("no CAP_IPC_LOCK here: only the guard of shared memory was exercised");
+        for proc in [&mesh.router, vision] {
+            assert!(said(proc).contains("RLIMIT_MEMLOCK"), "{}", said(proc));
+        }
+        assert!(router_pools.is_empty(), "the router maps {router_pools:?}");
+    }
+    assert!(mesh.all_alive(), "a process exited");
+}
+
+/// Whether this process may lock memory without limit (`CAP_IPC_LOCK`, or an unlimited
+/// `RLIMIT_MEMLOCK`), as its children then may.
+fn may_lock_without_limit() -> bool {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let ipc_lock = status
+        .lines()
+        .find_map(|l| l.strip_prefix("CapEff:"))
+        .and_then(|hex| u64::from_str_radix(hex.trim(), 16).ok())
+        .is_some_and(|caps| caps >> 14 & 1 == 1);
+    let mut limit = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes one rlimit into `limit`.
+    let read = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } == 0;
+    ipc_lock || (read && limit.rlim_cur == libc::RLIM_INFINITY)
+}
+
+/// The zenoh shared-memory pools process `pid` maps: its `/dev/shm/*.zenoh` mappings of 1 MiB
+/// or more (zenoh's own bookkeeping segments are a few pages).
+fn pools_mapped_by(pid: u32) -> std::collections::BTreeSet<String> {
+    let maps = std::fs::read_to_string(format!("/proc/{pid}/maps")).unwrap();
+    maps.lines()
+        .filter_map(|line| {
+            let mut fields = line.split_whitespace();
+            let range = fields.next()?;
+            let path = fields.nth(4)?;
+            let (start, end) = range.split_once('-')?;
+            let size = u64::from_str_radix(end, 16).ok()? - u64::from_str_radix(start, 16).ok()?;
+            (path.starts_with("/dev/shm/") && path.ends_with(".zenoh") && size >= 1 << 20)
+                .then(|| path.to_owned())
+        })
+        .collect()
 }
 
 /// A free loopback port for a process's `--metrics-listen`, and the flag's value.

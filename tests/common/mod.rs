@@ -59,11 +59,23 @@ impl Proc {
 
     /// [`Proc::start`] with `env` added to the inherited environment.
     pub fn start_with_env(name: &str, args: &[String], env: &[(&str, &Path)], logs: &Path) -> Proc {
+        let mut command = Command::new(BIN);
+        command.args(args).envs(env.iter().copied());
+        Proc::spawn(name, command, logs)
+    }
+
+    /// Starts `WRAPPER... vla-mesh ARGS`: the binary run by another program (`setpriv`, say).
+    pub fn start_under(wrapper: &[&str], name: &str, args: &[String], logs: &Path) -> Proc {
+        let (program, wrapper_args) = wrapper.split_first().expect("a wrapper program");
+        let mut command = Command::new(program);
+        command.args(wrapper_args).arg(BIN).args(args);
+        Proc::spawn(name, command, logs)
+    }
+
+    fn spawn(name: &str, mut command: Command, logs: &Path) -> Proc {
         let log = logs.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).unwrap();
-        let child = Command::new(BIN)
-            .args(args)
-            .envs(env.iter().copied())
+        let child = command
             .env("RUST_LOG", "info,zenoh=warn")
             .stdout(file.try_clone().unwrap())
             .stderr(file)
@@ -126,6 +138,11 @@ pub fn worker_with(
     extra: &[&str],
     logs: &Path,
 ) -> Proc {
+    Proc::start(id, &worker_args(stage, id, model, port, extra), logs)
+}
+
+/// The arguments of [`worker_with`].
+pub fn worker_args(stage: &str, id: &str, model: &Path, port: u16, extra: &[&str]) -> Vec<String> {
     let mut args: Vec<String> = vec![
         "serve".into(),
         stage.into(),
@@ -137,7 +154,7 @@ pub fn worker_with(
         format!("tcp/127.0.0.1:{port}"),
     ];
     args.extend(extra.iter().map(|s| s.to_string()));
-    Proc::start(id, &args, logs)
+    args
 }
 
 /// A robot-side client session connected to the router on `port`.

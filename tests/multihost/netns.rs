@@ -14,6 +14,9 @@
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
+/// Mounts an empty /dev/shm, then runs its arguments.
+const PRIVATE_SHM: &str = r#"mount -t tmpfs -o size=64m,mode=1777 vla-shm /dev/shm && exec "$@""#;
+
 /// Whether this process may build namespaces: root, with iproute2's `ip` on the path.
 pub fn can_build() -> Result<(), String> {
     let uid = std::fs::read_to_string("/proc/self/status")
@@ -185,6 +188,11 @@ impl Lab {
         let mut command = Command::new("ip");
         command
             .args(["netns", "exec", &netns])
+            // `ip netns exec` gives the process a mount namespace of its own; a fresh /dev/shm
+            // in it keeps zenoh's shared memory, which needs one /dev/shm on both sides, from
+            // carrying messages between hosts, as it cannot between machines (nor, here,
+            // between two processes of one host).
+            .args(["sh", "-c", PRIVATE_SHM, "sh"])
             .arg(program)
             .args(args)
             .env("RUST_LOG", "info,zenoh=warn")

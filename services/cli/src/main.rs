@@ -10,6 +10,7 @@
 mod commands;
 mod fleet;
 mod mesh_args;
+mod shared_memory;
 
 use std::io::IsTerminal;
 use std::process::ExitCode;

@@ -4,7 +4,8 @@
 //! `tcp/127.0.0.1:0` unless told otherwise, the router listens on `tcp/127.0.0.1:7447`, and
 //! processes with nothing to connect to connect there. Multicast scouting is always off, also
 //! when a config file turns it on: a mesh is built from explicit endpoints (workers' hosts run
-//! zenohd routers; robots connect as clients).
+//! zenohd routers; robots connect as clients). Large messages to processes on the same machine
+//! go through zenoh's shared memory, with a pool sized by [`shared_memory`].
 //!
 //! [`MetricsArgs`] is the `--metrics-listen` flag of the same processes: off unless given, and
 //! a bare port binds 127.0.0.1 only.
@@ -14,6 +15,8 @@ use std::path::PathBuf;
 
 use anyhow::{anyhow, Context, Result};
 use vla_telemetry::{Exporter, MetricsServer};
+
+use crate::shared_memory;
 
 /// Where the router listens when nothing else is said, and where others connect by default.
 pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
@@ -84,6 +87,7 @@ impl MeshArgs {
         }
         set(&mut config, "mode", format!("{mode:?}"))?;
         set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        shared_memory::apply(&mut config)?;
         let listen = self.listen_endpoints(role)?;
         let connect = match (self.connect.is_empty(), role) {
             (false, _) => self.connect.clone(),

@@ -8,8 +8,9 @@
 //! 3. Router saturation: many robots sending back to back; replies per second, and as a ratio
 //!    to the in-process pipeline's sequential rate.
 //!
-//! With `--metrics-overhead` it measures only what recording metrics costs the router: replies
-//! per second through a saturated router with null workers, recording off against on, in
+//! With `--compare metrics` it measures only what recording metrics costs the router, with
+//! `--compare shared-memory` what Zenoh shared memory between its sessions gains it: replies per
+//! second through a saturated router with null workers, the setting off against on, in
 //! alternating rounds of one run ([`throughput`]).
 
 mod throughput;
@@ -48,11 +49,13 @@ pub struct Args {
     /// Router queue delay in milliseconds during the overhead run (0 adds no wait).
     #[arg(long, default_value_t = 0)]
     max_queue_delay_ms: u64,
-    /// Measure only the router's throughput with metrics recording off vs on (null workers,
-    /// `--robots` clients back to back, `--duration` seconds per round) and print the ratio.
-    #[arg(long)]
-    metrics_overhead: bool,
-    /// Rounds per side of `--metrics-overhead` (sides alternate; medians are compared).
+    /// Measure only the router's throughput with this setting off vs on (null workers,
+    /// `--robots` clients back to back, `--duration` seconds per round) and print the ratio:
+    /// `metrics` (the router recording its metrics) or `shared-memory` (Zenoh shared memory
+    /// between the sessions, which with `--model` of the 1.7B moves its real frames).
+    #[arg(long, value_enum, value_name = "SETTING")]
+    compare: Option<throughput::Compared>,
+    /// Rounds per side of `--compare` (sides alternate; medians are compared).
     #[arg(long, default_value_t = 3)]
     rounds: usize,
     #[command(flatten)]
@@ -74,10 +77,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
         None => embedded_model()?,
     };
     let id = folder_id(&dir);
-    if args.metrics_overhead {
+    if let Some(compared) = args.compare {
         let cfg = vla_runtime::models::foundry_vla::FoundryVlaConfig::from_dir(&dir)
             .with_context(|| format!("reading {}", dir.display()))?;
         let plan = throughput::Plan {
+            compared,
             robots: args.robots.max(1),
             duration: Duration::from_secs_f64(args.duration.max(0.1)),
             rounds: args.rounds.max(1),

@@ -18,7 +18,9 @@
 //! What it forces, whatever the file says: mode `router` (that is what this process is) and
 //! multicast scouting off (a mesh is built from explicit endpoints, DESIGN.md §3). Where neither
 //! the file nor the flags name listen endpoints it listens on `tcp/127.0.0.1:7447`, not on
-//! `tcp/[::]:7447` as Eclipse's zenohd would: defaults stay on loopback.
+//! `tcp/[::]:7447` as Eclipse's zenohd would: defaults stay on loopback. Its shared-memory pool
+//! is sized as every other process's ([`shared_memory`]), so what it forwards from another
+//! machine to a process on its own goes through shared memory.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -26,6 +28,7 @@ use std::process::ExitCode;
 use anyhow::{anyhow, Context, Result};
 
 use crate::mesh_args::DEFAULT_ROUTER_ENDPOINT;
+use crate::shared_memory;
 
 /// Arguments of `vla-mesh zenohd`.
 #[derive(clap::Args)]
@@ -58,6 +61,7 @@ impl Args {
         }
         set(&mut config, "mode", "\"router\"".into())?;
         set(&mut config, "scouting/multicast/enabled", "false".into())?;
+        shared_memory::apply(&mut config)?;
         let listen = if !self.listen.is_empty() {
             Some(self.listen.clone())
         } else if listens_by_default(&config) {

@@ -1,17 +1,23 @@
-//! `bench-mesh --metrics-overhead`: what recording metrics costs a saturated router.
+//! `bench-mesh --compare metrics|shared-memory`: what recording metrics costs a saturated
+//! router, or what Zenoh shared memory between its sessions gains it.
 //!
 //! The router is the only real component: its stage workers are null workers that answer every
 //! batch at once with zero tensors of the shapes the router checks (from the model folder's
 //! [`ModelSpec`]), so the run is bound by the router (validation, admission, batching, dispatch,
-//! replies), not by model math. `robots` clients send back to back, each re-sending one
-//! pre-encoded request frame, for `duration` per round. Rounds alternate recording off and on
-//! (`RouterConfig::record_metrics`), each on a fresh router, so slow drift of a shared machine
-//! falls on both sides alike; the report is each side's median replies per second and their
-//! ratio (DESIGN.md §6: a ratio measured in the same run, never a bare time).
+//! replies) and by moving the frames, not by model math. `robots` clients send back to back,
+//! each re-sending one pre-encoded request frame, for `duration` per round. Rounds alternate the
+//! compared setting off and on, each on a fresh router and fresh sessions, so slow drift of a
+//! shared machine falls on both sides alike; the report is each side's median replies per
+//! second and their ratio (DESIGN.md §6: a ratio measured in the same run, never a bare time).
 //!
-//! In rounds with recording on, the router's registry is served on a loopback port-0 listener
-//! and scraped over HTTP at the end: `vla_router_requests_total{outcome="ok"}` must equal the
-//! replies the clients counted, so the "on" side really recorded every request.
+//! - `metrics`: `RouterConfig::record_metrics` off and on, shared memory on both sides.
+//! - `shared-memory`: every session's shared memory ([`crate::shared_memory`]) off and on,
+//!   metrics on both sides. With the 1.7B model's folder, each request moves its 4.8 MB of
+//!   images from the client to the router and on to the vision worker.
+//!
+//! The router's registry is served on a loopback port-0 listener and scraped over HTTP at the
+//! end of every round with recording on: `vla_router_requests_total{outcome="ok"}` must equal
+//! the replies the clients counted, so that side really recorded every request.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -33,9 +39,30 @@ use zenoh::Wait;
 
 use crate::fleet::robot_request;
 use crate::mesh_args::{MeshArgs, Role};
+use crate::shared_memory;
 
-/// How the overhead run is shaped.
+/// The setting whose two values the rounds alternate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Compared {
+    /// The router recording its metrics.
+    Metrics,
+    /// Zenoh shared memory between the sessions.
+    SharedMemory,
+}
+
+impl Compared {
+    fn name(self) -> &'static str {
+        match self {
+            Compared::Metrics => "metrics",
+            Compared::SharedMemory => "shared memory",
+        }
+    }
+}
+
+/// How the run is shaped.
 pub struct Plan {
+    /// What the two sides differ in.
+    pub compared: Compared,
     /// Clients sending back to back.
     pub robots: usize,
     /// Length of one round.
@@ -50,9 +77,9 @@ pub struct Plan {
 
 /// Replies per second of every round, per side.
 pub struct Report {
-    /// Rounds with recording off.
+    /// Rounds with the compared setting off.
     pub off: Vec<f64>,
-    /// Rounds with recording on.
+    /// Rounds with it on.
     pub on: Vec<f64>,
 }
 
@@ -61,28 +88,29 @@ impl Report {
     pub fn print(&self, plan: &Plan) {
         let show = |v: &[f64]| {
             v.iter()
-                .map(|r| format!("{r:.0}"))
+                .map(|r| format!("{r:.1}"))
                 .collect::<Vec<_>>()
                 .join(", ")
         };
         let (off, on) = (median(&self.off), median(&self.on));
+        let name = plan.compared.name();
         println!(
-            "router throughput, metrics off vs on ({} robots, null workers, {} rounds of {:.1} s each side, max batch {}):",
+            "router throughput, {name} off vs on ({} robots, null workers, {} rounds of {:.1} s each side, max batch {}):",
             plan.robots,
             plan.rounds,
             plan.duration.as_secs_f64(),
             plan.max_batch
         );
         println!(
-            "  metrics off: {off:.0} replies/s (rounds: {})",
+            "  {name} off: {off:.1} replies/s (rounds: {})",
             show(&self.off)
         );
         println!(
-            "  metrics on:  {on:.0} replies/s (rounds: {})",
+            "  {name} on:  {on:.1} replies/s (rounds: {})",
             show(&self.on)
         );
         println!(
-            "  on/off ratio: {:.3} ({:+.1}% throughput with metrics recorded)",
+            "  on/off ratio: {:.3} ({:+.1}% throughput with {name} on)",
             on / off,
             (on / off - 1.0) * 100.0
         );
@@ -120,10 +148,16 @@ pub async fn run(
         on: Vec::new(),
     };
     for round in 0..plan.rounds * 2 {
-        let record = round % 2 == 1;
-        let rate = one_round(&spec, dir, mesh, plan, &frames, record).await?;
-        tracing::info!(round, record, rate, "overhead round done");
-        if record {
+        let on = round % 2 == 1;
+        let rate = one_round(&spec, dir, mesh, plan, &frames, on).await?;
+        tracing::info!(
+            round,
+            compared = plan.compared.name(),
+            on,
+            rate,
+            "round done"
+        );
+        if on {
             report.on.push(rate);
         } else {
             report.off.push(rate);
@@ -132,15 +166,29 @@ pub async fn run(
     Ok(report)
 }
 
-/// One round on a fresh router: replies per second.
+/// One round on a fresh router, with the compared setting `on` or off: replies per second.
 async fn one_round(
     spec: &ModelSpec,
     dir: &std::path::Path,
     mesh: &MeshArgs,
     plan: &Plan,
     frames: &Arc<Vec<Vec<u8>>>,
-    record: bool,
+    on: bool,
 ) -> Result<f64> {
+    let record = on || plan.compared != Compared::Metrics;
+    let shared = on || plan.compared != Compared::SharedMemory;
+    let open = |args: &MeshArgs, role: Role| {
+        let config = args.zenoh_config(role);
+        async move {
+            let mut config = config?;
+            if !shared {
+                shared_memory::turn_off(&mut config)?;
+            }
+            zenoh::open(config)
+                .await
+                .map_err(|e| anyhow!("opening a zenoh session: {e}"))
+        }
+    };
     // A free loopback port per round, so rounds never wait on each other's sockets.
     let own = if mesh.listen.is_empty() {
         mesh.listening_on(vec!["tcp/127.0.0.1:0".to_owned()])
@@ -148,7 +196,7 @@ async fn one_round(
         mesh.clone()
     };
     let endpoints = own.listen_endpoints(Role::Hub)?;
-    let session = own.listening_on(endpoints.clone()).open(Role::Hub).await?;
+    let session = open(&own.listening_on(endpoints.clone()), Role::Hub).await?;
     let mut config = RouterConfig::new(vec![ServedModel {
         id: spec.id.clone(),
         dir: dir.to_owned(),
@@ -178,7 +226,7 @@ async fn one_round(
     };
     let mut workers = Vec::new();
     for stage in &spec.stages {
-        let session = member.open(Role::Member).await?;
+        let session = open(&member, Role::Member).await?;
         workers
             .push(NullWorker::start(session, &mesh.fleet, &spec.id, stage, plan.max_batch).await?);
         tokio::time::timeout(
@@ -188,7 +236,7 @@ async fn one_round(
         .await
         .map_err(|_| anyhow!("the null {} worker did not appear", stage.stage))?;
     }
-    let client = member.open(Role::Client).await?;
+    let client = open(&member, Role::Client).await?;
     let key = keys::infer(&mesh.fleet, &spec.id)?;
     let wait = Duration::from_secs(10);
     // One warm-up request, so the round measures a connected mesh.
@@ -224,8 +272,9 @@ async fn one_round(
     if failed > 0 {
         tracing::warn!(
             failed,
-            record,
-            "some requests failed during the overhead round"
+            compared = plan.compared.name(),
+            on,
+            "some requests failed during the round"
         );
     }
     if let Some(server) = exporter {
