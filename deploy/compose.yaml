@@ -12,9 +12,16 @@
 # only checkpoints/ is converted once, by the same service).
 name: vla-mesh
 
+# Every mesh process shares the zenohd's IPC namespace, so they have one /dev/shm, and may lock
+# memory without limit: zenoh then passes the large frames between them (images, batches,
+# replies) through shared memory instead of the containers' network. zenoh locks every pool it
+# maps, and vla-mesh keeps shared memory off in a process that may not (deploy/README.md).
 x-mesh-process: &mesh-process
   image: vla-mesh:latest
   restart: unless-stopped
+  ipc: "service:zenohd"
+  ulimits:
+    memlock: { soft: -1, hard: -1 }
   volumes:
     - models:/models:ro
   depends_on:
@@ -54,6 +61,12 @@ services:
   zenohd:
     image: vla-mesh:latest
     restart: unless-stopped
+    # The IPC namespace the mesh processes join. Each process takes at most an eighth of the
+    # free /dev/shm for its pool (64 MiB at most): 1 GiB holds the pools of 16 processes.
+    ipc: shareable
+    shm_size: 1gb
+    ulimits:
+      memlock: { soft: -1, hard: -1 }
     command: ["vla-mesh", "zenohd", "--config", "/etc/vla-mesh/zenoh/hub.json5", "--listen", "tcp/0.0.0.0:7447"]
     ports:
       - "127.0.0.1:7447:7447"

@@ -237,6 +237,26 @@ pub fn compose_agrees_with_prometheus_and_grafana() {
         };
         assert_eq!(flag(&args, "--mode"), want, "{name}: zenoh mode");
     }
+    // One /dev/shm and unlimited lockable memory for every mesh process, or zenoh's shared
+    // memory between them stays off (services/cli/src/shared_memory.rs).
+    assert_eq!(text(&service("zenohd")["ipc"]), "shareable", "zenohd ipc");
+    for (name, svc) in services {
+        let name = text(name);
+        // The one-shot `models` service opens no zenoh session.
+        if text(&svc["image"]) != "vla-mesh:latest" || name == "models" {
+            continue;
+        }
+        if name != "zenohd" {
+            assert_eq!(text(&svc["ipc"]), "service:zenohd", "{name}: ipc");
+        }
+        for bound in ["soft", "hard"] {
+            assert_eq!(
+                text(&svc["ulimits"]["memlock"][bound]),
+                "-1",
+                "{name}: memlock {bound} limit"
+            );
+        }
+    }
     let zenohd = strings(&service("zenohd")["command"]);
     let hub = flag(&zenohd, "--config").expect("zenohd --config");
     assert!(
