@@ -611,7 +611,8 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
     .unwrap();
     let network_only = network_only.display().to_string();
     let privileged = may_lock_without_limit();
-    // A worker as an unprivileged service runs: no CAP_IPC_LOCK, 8 MiB of lockable memory.
+    // A worker as an unprivileged service runs: no CAP_IPC_LOCK, 8 MiB of lockable memory
+    // (without privileges, every process here already runs so).
     let unprivileged = [
         "prlimit",
         "--memlock=8388608:8388608",
@@ -625,7 +626,11 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
     let router = router(&model_dir, port, &["--max-queue-delay-ms", "10"], &logs);
     let workers = vec![
         worker("vision", "vision-a", &model_dir, port, &logs),
-        Proc::start_under(&unprivileged, "llm-a", &llm_args, &logs),
+        if privileged {
+            Proc::start_under(&unprivileged, "llm-a", &llm_args, &logs)
+        } else {
+            Proc::start("llm-a", &llm_args, &logs)
+        },
         worker_with(
             "flow",
             "flow-a",
