@@ -5,7 +5,8 @@
 //! processes with nothing to connect to connect there. Multicast scouting is always off, also
 //! when a config file turns it on: a mesh is built from explicit endpoints (workers' hosts run
 //! zenohd routers; robots connect as clients). Large messages to processes on the same machine
-//! go through zenoh's shared memory, with a pool sized by [`shared_memory`].
+//! go through zenoh's shared memory where [`shared_memory`] finds that safe, which also sizes
+//! its pool.
 //!
 //! [`MetricsArgs`] is the `--metrics-listen` flag of the same processes: off unless given, and
 //! a bare port binds 127.0.0.1 only.
