@@ -49,6 +49,29 @@ async fn expect_exact(
     assert!(d <= 1e-6, "robot {robot} tick {tick}: differs by {d}");
 }
 
+/// Robots `0..robots` send their requests of ticks `0..ticks` in turn, all robots at once, and
+/// each must be answered with exactly the in-process model's actions.
+async fn all_robots_get_exact_actions(
+    session: &zenoh::Session,
+    model: &Arc<FoundryVla>,
+    robots: u64,
+    ticks: u64,
+    timeout_ms: u32,
+) {
+    let mut tasks = tokio::task::JoinSet::new();
+    for robot in 0..robots {
+        let (session, model) = (session.clone(), Arc::clone(model));
+        tasks.spawn(async move {
+            for tick in 0..ticks {
+                expect_exact(&session, &model, robot, tick, timeout_ms).await;
+            }
+        });
+    }
+    while let Some(done) = tasks.join_next().await {
+        done.expect("robot task");
+    }
+}
+
 struct Mesh {
     port: u16,
     router: Proc,
@@ -487,18 +510,7 @@ async fn a_worker_refusing_batches_from_its_full_queue_costs_no_robot_an_error()
     );
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
-    let mut tasks = tokio::task::JoinSet::new();
-    for robot in 0..24u64 {
-        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
-        tasks.spawn(async move {
-            for tick in 0..2 {
-                expect_exact(&session, &model, robot, tick, 20_000).await;
-            }
-        });
-    }
-    while let Some(done) = tasks.join_next().await {
-        done.expect("robot task");
-    }
+    all_robots_get_exact_actions(&session, &mesh.model, 24, 2, 20_000).await;
     // The refusals did happen (the worker counts them itself), and the router counted them as
     // refusals, not as failed attempts.
     let refused = scrape(
@@ -651,18 +663,7 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
     };
     let session = client(mesh.port).await;
     mesh.ready(&session).await;
-    let mut robots = tokio::task::JoinSet::new();
-    for robot in 0..4u64 {
-        let (session, model) = (session.clone(), Arc::clone(&mesh.model));
-        robots.spawn(async move {
-            for tick in 0..3 {
-                expect_exact(&session, &model, robot, tick, 10_000).await;
-            }
-        });
-    }
-    while let Some(done) = robots.join_next().await {
-        done.expect("robot task");
-    }
+    all_robots_get_exact_actions(&session, &mesh.model, 4, 3, 10_000).await;
 
     let said = |proc: &Proc| {
         let log = proc.log_text();

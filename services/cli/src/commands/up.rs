@@ -4,8 +4,8 @@
 //! loopback exactly as separate processes would be) on a built-in tiny model written by
 //! init-model's `tiny` preset, listening on 127.0.0.1 only with multicast scouting off. It prints
 //! where to send requests. With `--robots N` it also runs a simulated fleet for `--duration`
-//! seconds, prints the fleet's report and exits with its status; otherwise it serves until
-//! Ctrl-C.
+//! seconds (after one untimed warm-up request), prints the fleet's report and exits with its
+//! status; otherwise it serves until Ctrl-C.
 //!
 //! With `--metrics-listen HOST:PORT` one HTTP listener serves every component's metrics (the
 //! router's registry, and one registry per worker tagged `component="<stage>"` so the three
@@ -15,7 +15,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use vla_mesh_protocol::{keys, Stage};
@@ -26,7 +26,7 @@ use vla_runtime::weights::StoreAs;
 use vla_telemetry::{Exporter, MetricsServer, Readiness};
 use vla_worker::{WorkerConfig, WorkerMetrics};
 
-use crate::fleet::FleetPlan;
+use crate::fleet::{robot_request, FleetPlan};
 use crate::mesh_args::{MeshArgs, MetricsArgs, Role};
 
 /// Arguments of `vla-mesh up`.
@@ -196,6 +196,30 @@ impl EmbeddedMesh {
     }
 }
 
+/// Sends one request through every stage and waits for its reply, whatever it says; returns
+/// how long that took. The first messages between two sessions on this machine lock each
+/// other's shared-memory pools (about 2 ms per MiB here, see [`crate::shared_memory`]), a
+/// one-time cost of starting a mesh that the fleet's report should not count as serving time.
+async fn warm_up(
+    session: &zenoh::Session,
+    fleet: &str,
+    cfg: &FoundryVlaConfig,
+    model: &str,
+) -> Result<Duration> {
+    let probe = robot_request(cfg, model, 0, 0, 30_000)?;
+    let start = Instant::now();
+    vla_router::client::infer(
+        session,
+        fleet,
+        &probe.request,
+        &probe.tensors,
+        Duration::from_secs(35),
+    )
+    .await
+    .context("the warm-up request")?;
+    Ok(start.elapsed())
+}
+
 /// Runs the embedded mesh.
 pub fn run(args: Args) -> Result<ExitCode> {
     // The id is the named folder's, also when its weights were converted into a cache folder.
@@ -231,6 +255,11 @@ pub fn run(args: Args) -> Result<ExitCode> {
         let code = match args.robots {
             Some(robots) => {
                 let session = mesh.client(&args.mesh).await?;
+                let took = warm_up(&session, &args.mesh.fleet, &cfg, &model).await?;
+                println!(
+                    "  warm-up: one untimed request through every stage, {:.0} ms",
+                    took.as_secs_f64() * 1e3
+                );
                 let plan = FleetPlan {
                     fleet: args.mesh.fleet.clone(),
                     model: model.clone(),
