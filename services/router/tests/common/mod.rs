@@ -74,6 +74,12 @@ fn base_config() -> zenoh::Config {
     config
         .insert_json5("scouting/multicast/enabled", "false")
         .unwrap();
+    // This crate's sessions carry no shared memory (only the vla-mesh binary turns it on, where
+    // it is safe: services/cli/src/shared_memory.rs), but a workspace build compiles zenoh with
+    // it, and zenoh's defaults would then use it between these test sessions.
+    config
+        .insert_json5("transport/shared_memory/enabled", "false")
+        .unwrap();
     config
 }
 
