@@ -27,7 +27,7 @@
 //!   the first requests after a mesh starts wait for it.
 //!
 //! A zenoh config file (`--zenoh-config`) that turns shared memory off, or sets a pool size of
-//! its own, is obeyed.
+//! its own, is obeyed; the lock rule above holds either way.
 
 use std::fmt;
 use std::path::Path;
