@@ -623,6 +623,9 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
     .unwrap();
     let network_only = network_only.display().to_string();
     let privileged = may_lock_without_limit();
+    // What a process needs for a pool at all (services/cli/src/shared_memory.rs: an eighth of
+    // /dev/shm's free space, at least 8 MiB).
+    let pools_fit = dev_shm_free() >= 64 << 20;
     // A worker as an unprivileged service runs: no CAP_IPC_LOCK, 8 MiB of lockable memory
     // (without privileges, every process here already runs so).
     let unprivileged = [
@@ -692,9 +695,9 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
             proc.name
         );
     }
-    if privileged {
+    if privileged && pools_fit {
         for proc in [&mesh.router, vision] {
-            assert!(said(proc).starts_with("a pool of 64 MiB"), "{}", said(proc));
+            assert!(said(proc).starts_with("a pool of "), "{}", said(proc));
         }
         // The router's batches reached the vision worker through the router's pool, and its
         // replies came back through the worker's: each maps the other's.
@@ -705,11 +708,17 @@ async fn processes_on_one_machine_pass_frames_through_shared_memory_only_where_t
             "the router ({router_pools:?}) and the vision worker ({vision_pools:?}) share {both:?}"
         );
     } else {
-        // This machine lets no process lock memory without limit: the guard keeps every
-        // vla-mesh process off shared memory, and the requests above went over the network.
-        eprintln!("no CAP_IPC_LOCK here: only the guard of shared memory was exercised");
+        // This machine lets no process lock memory without limit, or has no room for a pool:
+        // the guard keeps every vla-mesh process off shared memory, and the requests above went
+        // over the network.
+        eprintln!("no CAP_IPC_LOCK or no room in /dev/shm here: only the guard was exercised");
+        let why = if privileged {
+            "/dev/shm"
+        } else {
+            "RLIMIT_MEMLOCK"
+        };
         for proc in [&mesh.router, vision] {
-            assert!(said(proc).contains("RLIMIT_MEMLOCK"), "{}", said(proc));
+            assert!(said(proc).contains(why), "{}", said(proc));
         }
         assert!(router_pools.is_empty(), "the router maps {router_pools:?}");
     }
@@ -732,6 +741,19 @@ fn may_lock_without_limit() -> bool {
     // SAFETY: getrlimit writes one rlimit into `limit`.
     let read = unsafe { libc::getrlimit(libc::RLIMIT_MEMLOCK, &mut limit) } == 0;
     ipc_lock || (read && limit.rlim_cur == libc::RLIM_INFINITY)
+}
+
+/// The free bytes of /dev/shm (0 without one).
+fn dev_shm_free() -> u64 {
+    // SAFETY: an all-zero statvfs is a valid value for statvfs to overwrite.
+    let mut stat: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: the path is a NUL-terminated C string and `stat` a valid out-pointer.
+    let read = unsafe { libc::statvfs(c"/dev/shm".as_ptr(), &mut stat) } == 0;
+    if read {
+        stat.f_bavail.saturating_mul(stat.f_frsize)
+    } else {
+        0
+    }
 }
 
 /// The zenoh shared-memory pools process `pid` maps: its `/dev/shm/*.zenoh` mappings of 1 MiB
